@@ -1,0 +1,1 @@
+"""Pure torch geometry under the project's single camera convention (see ``camera``)."""
