@@ -1,0 +1,107 @@
+"""The ``unisplat`` command: LightningCLI (subclass mode) for fit/validate/test/predict, plus ``data``,
+``list`` and ``grid`` commands dispatched before Lightning is imported so they answer quickly."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from typing import Sequence
+
+USAGE = """usage: unisplat <command> [options]
+
+Training and evaluation (LightningCLI; any LightningModule / DataModule by class_path):
+  fit        --config CFG.yaml [--config MORE.yaml] [--dotted.key=value ...]
+  validate   --config CFG.yaml [--ckpt_path CKPT]
+  test       --config CFG.yaml [--model.checkpoint CKPT]
+  predict    --config CFG.yaml
+
+Data and tools:
+  data synth    generate the built-in synthetic dataset      (unisplat data synth --help)
+  data inspect  validate shards, print their schema, write a Rerun recording
+  list          the registered components (encoders, heads, renderers, losses, teachers, text encoders)
+  grid          run an ablation grid of configs               (unisplat grid --help)
+
+`unisplat <command> --help` describes each command's options.
+"""
+
+LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
+
+# Modules whose import makes the short class names of tasks and data modules resolvable in YAML.
+TASK_MODULES = ("unisplat.tasks", "unisplat.data.datamodule", "unisplat.callbacks")
+
+
+def list_components() -> str:
+    """The registries' contents, one line per registry."""
+    from unisplat.registry import ALL_REGISTRIES, COMPONENT_MODULES
+
+    for name in COMPONENT_MODULES:
+        importlib.import_module(name)
+    width = max(len(r.name) for r in ALL_REGISTRIES)
+    return "\n".join(f"{r.name:<{width}}  {', '.join(r.names()) or '(none)'}" for r in ALL_REGISTRIES)
+
+
+def run_lightning(argv: Sequence[str]) -> None:
+    """LightningCLI in subclass mode: one CLI for every LightningModule and DataModule."""
+    from lightning.pytorch.cli import LightningCLI
+
+    for name in TASK_MODULES:
+        importlib.import_module(name)
+
+    class UniSplatCLI(LightningCLI):
+        def after_fit(self) -> None:
+            _print_fit_summary(self.trainer, self.config)
+
+    UniSplatCLI(
+        model_class=None,
+        datamodule_class=None,
+        subclass_mode_model=True,
+        subclass_mode_data=True,
+        save_config_kwargs={"overwrite": True},
+        args=list(argv),
+        auto_configure_optimizers=False,
+    )
+
+
+def _print_fit_summary(trainer, config) -> None:
+    """After ``fit``: where the checkpoint and recording are, and the command that evaluates the run."""
+    if not trainer.is_global_zero:
+        return
+    ckpt = None
+    if trainer.checkpoint_callback is not None:
+        ckpt = trainer.checkpoint_callback.last_model_path or trainer.checkpoint_callback.best_model_path
+    lines = ["", "== UniSplat run finished =="]
+    lines.append(f"checkpoint : {ckpt or '(none saved)'}")
+    for cb in trainer.callbacks:
+        path = getattr(cb, "recording_path", None)
+        if path:
+            lines.append(f"recording  : {path}   (view with: rerun {path})")
+    if ckpt:
+        lines.append(f"evaluate   : unisplat test --config configs/eval/synth.yaml --model.checkpoint {ckpt}")
+    print("\n".join(lines), flush=True)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(USAGE)
+        return
+    command, rest = argv[0], argv[1:]
+    if command == "list":
+        print(list_components())
+    elif command == "data":
+        from unisplat.data.commands import main as data_main
+
+        data_main(rest)
+    elif command == "grid":
+        from unisplat.grid import main as grid_main
+
+        grid_main(rest)
+    elif command in LIGHTNING_COMMANDS:
+        run_lightning(argv)
+    else:
+        print(f"unisplat: unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+if __name__ == "__main__":
+    main()
