@@ -1,0 +1,328 @@
+"""The shard sample schema (DESIGN §4.1): validation and the webdataset per-file encoding of one clip.
+
+A sample is a plain dict of numpy arrays for one scene clip of V views (see DESIGN §4.1 for the table).
+:func:`validate_sample` checks dtypes, shapes and geometric sanity and raises :class:`SampleError`
+naming the shard, the key and the field; :func:`encode` / :func:`decode` map the dict to and from the
+``{suffix: bytes}`` files webdataset groups by key (``<key>.<suffix>`` inside a tar).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import re
+from typing import Any
+
+import numpy as np
+from PIL import Image
+
+SCHEMA_VERSION = 1
+CLASSES: tuple[str, ...] = ("wall", "floor", "ceiling", "chair", "table", "sofa", "bed", "other")
+
+ARRAY_FIELDS = ("cams", "K", "depth", "label", "boxes", "occ")  # stored as <key>.<field>.npy
+TEACHER_ARRAYS = ("pose_enc", "points", "conf", "sem")
+TEACHER_STRINGS = ("names", "versions")
+OPTIONAL_FIELDS = ("depth", "label", "teacher", "boxes", "occ", "refer")
+REQUIRED_FIELDS = ("meta", "rgb", "cams", "K")
+_RGB_FILE = re.compile(r"^rgb\.(\d+)\.(png|jpg|jpeg)$")
+_ROTATION_TOL = 1e-3
+
+
+class SampleError(ValueError):
+    """A sample that breaks the schema; the message names the shard, the key and the field."""
+
+    def __init__(self, shard: str, key: str, field: str, problem: str) -> None:
+        self.shard, self.key, self.field, self.problem = shard, key, field, problem
+        super().__init__(f"{shard}: sample {key!r}: field {field!r}: {problem}")
+
+    def __reduce__(self):  # picklable across DataLoader worker processes
+        return (SampleError, (self.shard, self.key, self.field, self.problem))
+
+
+def _check_array(
+    value: Any, field: str, dtype: np.dtype | str, shape: tuple[int | None, ...], fail
+) -> np.ndarray:
+    """``value`` must be an ndarray of ``dtype`` whose shape matches ``shape`` (None = any size)."""
+    if not isinstance(value, np.ndarray):
+        fail(field, f"expected a numpy array of {np.dtype(dtype)} {_shape_str(shape)}, got {type(value).__name__}")
+    if value.dtype != np.dtype(dtype):
+        fail(field, f"expected dtype {np.dtype(dtype)}, got {value.dtype}")
+    if value.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, value.shape)):
+        fail(field, f"expected shape {_shape_str(shape)}, got {list(value.shape)}")
+    return value
+
+
+def _shape_str(shape: tuple[int | None, ...]) -> str:
+    return "[" + ", ".join("*" if s is None else str(s) for s in shape) + "]"
+
+
+def _check_finite(arr: np.ndarray, field: str, fail) -> None:
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        where = tuple(int(i) for i in np.argwhere(bad)[0])
+        fail(field, f"expected finite values, found {int(bad.sum())} NaN/inf (first at index {list(where)})")
+
+
+def _check_meta(sample: dict, fail) -> tuple[int, int, int]:
+    meta = sample["meta"]
+    if not isinstance(meta, dict):
+        fail("meta", f"expected a dict, got {type(meta).__name__}")
+    for name in ("scene", "dataset"):
+        if not isinstance(meta.get(name), str):
+            fail(f"meta.{name}", f"expected a string, got {meta.get(name)!r}")
+    sizes = []
+    for name in ("views", "height", "width"):
+        value = meta.get(name)
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+            fail(f"meta.{name}", f"expected a positive integer, got {value!r}")
+        sizes.append(int(value))
+    try:
+        json.dumps(meta)
+    except (TypeError, ValueError) as err:
+        fail("meta", f"expected JSON-serialisable values ({err})")
+    return sizes[0], sizes[1], sizes[2]
+
+
+def _check_cameras(sample: dict, V: int, H: int, W: int, fail) -> None:
+    cams = _check_array(sample["cams"], "cams", np.float32, (V, 4, 4), fail)
+    _check_finite(cams, "cams", fail)
+    if not np.allclose(cams[:, 3], [0, 0, 0, 1], atol=1e-6):
+        fail("cams", "expected world-to-camera rigid transforms with last row [0, 0, 0, 1]")
+    R = cams[:, :3, :3].astype(np.float64)
+    det = np.linalg.det(R)
+    ortho = np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
+    bad = np.flatnonzero((np.abs(det - 1.0) > _ROTATION_TOL) | (ortho > _ROTATION_TOL))
+    if bad.size:
+        i = int(bad[0])
+        fail("cams", f"view {i}: rotation is not invertible/orthonormal (det R = {det[i]:.6g}, expected 1)")
+    K = _check_array(sample["K"], "K", np.float32, (V, 3, 3), fail)
+    _check_finite(K, "K", fail)
+    if (K[:, 0, 0] <= 0).any() or (K[:, 1, 1] <= 0).any():
+        fail("K", "expected positive focal lengths fx, fy")
+    if not np.allclose(K[:, 2], [0, 0, 1]) or not np.allclose(K[:, 1, 0], 0) or (
+        np.abs(K[:, 0, 1]) > 1e-4 * K[:, 0, 0]
+    ).any():
+        fail("K", "expected pinhole intrinsics [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew)")
+    cx, cy = K[:, 0, 2], K[:, 1, 2]
+    if ((cx <= 0) | (cx >= W) | (cy <= 0) | (cy >= H)).any():
+        fail("K", f"expected the principal point inside the {W}x{H} image")
+
+
+def _check_dense(sample: dict, V: int, H: int, W: int, num_classes: int, fail) -> None:
+    if "depth" in sample:
+        depth = _check_array(sample["depth"], "depth", np.float16, (V, H, W), fail)
+        _check_finite(depth, "depth", fail)
+        if (depth < 0).any():
+            fail("depth", "expected metric depth >= 0 (0 = invalid)")
+    if "label" in sample:
+        label = _check_array(sample["label"], "label", np.uint8, (V, H, W), fail)
+        if label.size and int(label.max()) > num_classes:
+            fail("label", f"expected class ids in [0, {num_classes}] (0 = ignore), found {int(label.max())}")
+
+
+def _check_teacher(sample: dict, V: int, H: int, W: int, fail) -> None:
+    teacher = sample["teacher"]
+    if not isinstance(teacher, dict):
+        fail("teacher", f"expected a dict, got {type(teacher).__name__}")
+    unknown = set(teacher) - set(TEACHER_ARRAYS) - set(TEACHER_STRINGS)
+    if unknown:
+        fail("teacher", f"unexpected entries {sorted(unknown)}; known: {list(TEACHER_ARRAYS + TEACHER_STRINGS)}")
+    for name in TEACHER_STRINGS:
+        if not isinstance(teacher.get(name), str):
+            fail(f"teacher.{name}", f"expected a string, got {teacher.get(name)!r}")
+    specs = {
+        "pose_enc": (np.float32, (V, 9)),
+        "points": (np.float16, (V, H, W, 3)),
+        "conf": (np.float16, (V, H, W)),
+        "sem": (np.float16, (V, None, H // 2, W // 2)),
+    }
+    for name, (dtype, shape) in specs.items():
+        if name in teacher:
+            _check_finite(_check_array(teacher[name], f"teacher.{name}", dtype, shape, fail), f"teacher.{name}", fail)
+    if "pose_enc" in teacher:
+        fov = teacher["pose_enc"][:, 7:]
+        if ((fov <= 0) | (fov >= np.pi)).any():
+            fail("teacher.pose_enc", "expected fields of view fov_h, fov_w in (0, pi)")
+    if "points" in teacher and "pose_enc" not in teacher:
+        fail("teacher.points", "expected teacher.pose_enc as well (points are re-expressed with the teacher's cameras)")
+    if "conf" in teacher and (teacher["conf"] < 0).any():
+        fail("teacher.conf", "expected confidence >= 0")
+
+
+def _check_annotations(sample: dict, num_classes: int, fail) -> None:
+    if "boxes" in sample:
+        boxes = _check_array(sample["boxes"], "boxes", np.float32, (None, 10), fail)
+        _check_finite(boxes, "boxes", fail)
+        cls = boxes[:, 9]
+        if (boxes[:, 3:6] < 0).any() or (cls != np.round(cls)).any() or ((cls < 1) | (cls > num_classes)).any():
+            fail("boxes", f"expected sizes >= 0 and integer class ids in [1, {num_classes}] in column 9")
+    if "occ" in sample:
+        occ = _check_array(sample["occ"], "occ", np.int16, (None, 4), fail)
+        if (occ[:, :3] < 0).any() or (occ[:, 3] < 0).any() or (occ[:, 3] > num_classes).any():
+            fail("occ", f"expected voxel indices >= 0 and labels in [0, {num_classes}]")
+    if "refer" in sample:
+        refer = sample["refer"]
+        n_boxes = len(sample["boxes"]) if "boxes" in sample else 0
+        if not isinstance(refer, list):
+            fail("refer", f"expected a list of prompts, got {type(refer).__name__}")
+        for i, item in enumerate(refer):
+            ok = (
+                isinstance(item, dict)
+                and isinstance(item.get("text"), str)
+                and isinstance(item.get("target"), int)
+                and isinstance(item.get("distractors"), int)
+            )
+            if not ok or not 0 <= item["target"] < n_boxes or item["distractors"] < 0:
+                fail(
+                    f"refer[{i}]",
+                    f'expected {{"text": str, "target": box index in [0, {n_boxes}), "distractors": int >= 0}}, '
+                    f"got {item!r}",
+                )
+
+
+def validate_sample(sample: dict, where: str, num_classes: int = len(CLASSES)) -> dict:
+    """Check ``sample`` against the schema; raise :class:`SampleError` naming ``where`` (the shard), key, field.
+
+    Returns the sample unchanged. ``num_classes`` is the length of the shard set's class list.
+    """
+    key = sample.get("__key__") if isinstance(sample, dict) else None
+    key_str = str(key) if key is not None else "?"
+
+    def fail(field: str, problem: str):
+        raise SampleError(where, key_str, field, problem)
+
+    if not isinstance(key, str) or not key or "." in key:
+        fail("__key__", f"expected a non-empty string without dots (webdataset splits at the first dot), got {key!r}")
+    for name in REQUIRED_FIELDS:
+        if name not in sample:
+            fail(name, "missing required field")
+    unknown = {k for k in sample if not k.startswith("__")} - set(REQUIRED_FIELDS) - set(OPTIONAL_FIELDS)
+    if unknown:
+        fail(sorted(unknown)[0], f"unknown field; known: {list(REQUIRED_FIELDS + OPTIONAL_FIELDS)}")
+    V, H, W = _check_meta(sample, fail)
+    _check_array(sample["rgb"], "rgb", np.uint8, (V, H, W, 3), fail)
+    _check_cameras(sample, V, H, W, fail)
+    _check_dense(sample, V, H, W, num_classes, fail)
+    if "teacher" in sample:
+        _check_teacher(sample, V, H, W, fail)
+    _check_annotations(sample, num_classes, fail)
+    return sample
+
+
+def _npy_bytes(arr: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(arr), allow_pickle=False)
+    return buf.getvalue()
+
+
+def _png_bytes(img: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(img, mode="RGB").save(buf, format="PNG", compress_level=1)
+    return buf.getvalue()
+
+
+def encode(sample: dict) -> dict[str, bytes]:
+    """The webdataset files of a (validated) sample: ``{suffix: bytes}``, e.g. ``"rgb.0.png"``, ``"cams.npy"``."""
+    files: dict[str, bytes] = {"json": json.dumps(sample["meta"], sort_keys=True).encode()}
+    for i, img in enumerate(sample["rgb"]):
+        files[f"rgb.{i}.png"] = _png_bytes(img)
+    for name in ARRAY_FIELDS:
+        if name in sample:
+            files[f"{name}.npy"] = _npy_bytes(sample[name])
+    if "teacher" in sample:
+        teacher = sample["teacher"]
+        buf = io.BytesIO()
+        arrays = {k: np.ascontiguousarray(teacher[k]) for k in TEACHER_ARRAYS if k in teacher}
+        arrays.update({k: np.array(teacher[k]) for k in TEACHER_STRINGS})  # 0-d unicode arrays, no pickle
+        np.savez_compressed(buf, **arrays)
+        files["teacher.npz"] = buf.getvalue()
+    if "refer" in sample:
+        files["refer.json"] = json.dumps(sample["refer"]).encode()
+    return files
+
+
+def _load_npy(data: bytes, fail, field: str) -> np.ndarray:
+    try:
+        return np.load(io.BytesIO(data), allow_pickle=False)
+    except (ValueError, OSError, EOFError) as err:
+        fail(field, f"unreadable .npy file ({err})")
+
+
+def _load_teacher(data: bytes, fail) -> dict:
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+            teacher = {name: npz[name] for name in npz.files}
+    except Exception as err:  # zipfile/zlib/numpy all raise their own types for a corrupt archive
+        fail("teacher.npz", f"unreadable .npz archive ({type(err).__name__}: {err})")
+    for name in TEACHER_STRINGS:
+        if name in teacher:
+            teacher[name] = str(teacher[name]) if teacher[name].ndim == 0 else teacher[name]
+    return teacher
+
+
+def _load_rgb(files: dict[str, bytes], views: int, fail) -> np.ndarray:
+    by_view: dict[int, str] = {}
+    for name in files:
+        match = _RGB_FILE.match(name)
+        if match:
+            by_view[int(match.group(1))] = name
+    if sorted(by_view) != list(range(views)):
+        fail("rgb", f"expected files rgb.0.png .. rgb.{views - 1}.png (meta.views = {views}), found {sorted(by_view)}")
+    images = []
+    for i in range(views):
+        try:
+            with Image.open(io.BytesIO(files[by_view[i]])) as img:
+                if img.mode != "RGB":
+                    fail(by_view[i], f"expected an 8-bit RGB image, got mode {img.mode}")
+                images.append(np.array(img))
+        except (OSError, SyntaxError) as err:
+            fail(by_view[i], f"unreadable image ({err})")
+    if len({im.shape for im in images}) != 1:
+        fail("rgb", f"views differ in size: {[im.shape for im in images]}")
+    return np.stack(images)
+
+
+def decode(files: dict[str, Any], where: str | None = None) -> dict:
+    """A sample dict (numpy, writable arrays) from webdataset's grouped files ``{"__key__", suffix: bytes}``.
+
+    ``where`` defaults to the sample's ``__url__``. Missing or unreadable files raise :class:`SampleError`;
+    the result is not validated here (see :func:`validate_sample`).
+    """
+    key = str(files.get("__key__", "?"))
+    where = where or str(files.get("__url__", "?"))
+    files = {name if name.startswith("__") else name.lower(): data for name, data in files.items()}  # as webdataset
+
+    def fail(field: str, problem: str):
+        raise SampleError(where, key, field, problem)
+
+    arrays = {f"{name.lower()}.npy": name for name in ARRAY_FIELDS}
+    known = {"json", "teacher.npz", "refer.json", *arrays}
+    for name in files:
+        if not name.startswith("__") and name not in known and not _RGB_FILE.match(name):
+            fail(name, f"unexpected file {key}.{name}")
+    for name in ("json", "cams.npy", "k.npy"):
+        if name not in files:
+            fail(arrays.get(name, name) + (".npy" if name in arrays else ""), f"missing required file {key}.{name}")
+    try:
+        meta = json.loads(files["json"])
+    except (ValueError, UnicodeDecodeError) as err:
+        fail("json", f"unreadable JSON ({err})")
+    if not isinstance(meta, dict) or not isinstance(meta.get("views"), int):
+        fail("meta.views", f"expected a JSON object with an integer 'views', got {meta!r}")
+    sample: dict[str, Any] = {"__key__": key, "meta": meta, "rgb": _load_rgb(files, meta["views"], fail)}
+    if "__url__" in files:
+        sample["__url__"] = files["__url__"]
+    for file_name, name in arrays.items():
+        if file_name in files:
+            sample[name] = _load_npy(files[file_name], fail, f"{name}.npy")
+    if "teacher.npz" in files:
+        sample["teacher"] = _load_teacher(files["teacher.npz"], fail)
+    if "refer.json" in files:
+        try:
+            sample["refer"] = json.loads(files["refer.json"])
+        except (ValueError, UnicodeDecodeError) as err:
+            fail("refer.json", f"unreadable JSON ({err})")
+    return sample
+
+
+__all__ = ["CLASSES", "SCHEMA_VERSION", "SampleError", "validate_sample", "encode", "decode"]

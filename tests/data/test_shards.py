@@ -1,0 +1,178 @@
+"""Shard sets: bit-exact round trips, clear errors for corrupt shards, skip-and-count, atomic writes."""
+
+from __future__ import annotations
+
+import io
+import json
+import tarfile
+
+import numpy as np
+import pytest
+from conftest import plane_sample, write_set
+from test_schema import _assert_same, _nan_camera, _singular_pose
+
+from unisplat.data.schema import SCHEMA_VERSION, SampleError, encode
+from unisplat.data.shards import (
+    ShardWriter,
+    SkipCounter,
+    iter_samples,
+    read_evaluation_index,
+    read_index,
+    write_evaluation_index,
+)
+
+
+@pytest.fixture
+def samples() -> list[dict]:
+    return [plane_sample(f"plane_{i}", seed=i) for i in range(5)]
+
+
+def test_round_trip_preserves_every_field_and_writes_the_index(tmp_path, samples):
+    urls = write_set(tmp_path, "train", samples, samples_per_shard=2)
+    assert [p.split("/")[-1] for p in urls] == ["train-000000.tar", "train-000001.tar", "train-000002.tar"]
+    index = read_index(tmp_path)
+    assert index["samples"] == 5 and index["shard_samples"] == [2, 2, 1] and index["schema_version"] == SCHEMA_VERSION
+    assert (index["views"], index["height"], index["width"], index["sem_dim"]) == (4, 16, 24, 8)
+    assert index["classes"][0] == "wall" and index["dataset"] == "plane" and index["split"] == "train"
+    back = list(iter_samples(urls))
+    assert [s["__key__"] for s in back] == [s["__key__"] for s in samples]
+    for a, b in zip(samples, back):
+        _assert_same(a, b)
+        assert b["__url__"] in urls
+
+
+def test_url_specs_brace_pipe_and_joins_read_the_same(tmp_path, samples):
+    write_set(tmp_path, "val", samples, samples_per_shard=2)
+    keys = [s["__key__"] for s in samples]
+    specs = [
+        f"{tmp_path}/val-{{000000..000002}}.tar",
+        [f"pipe:cat {tmp_path}/val-00000{i}.tar" for i in range(3)],
+        f"{tmp_path}/val-000000.tar::{tmp_path}/val-{{000001..000002}}.tar",
+    ]
+    for spec in specs:
+        assert [s["__key__"] for s in iter_samples(spec)] == keys
+
+
+def _raw_shard(path, samples: list[dict], raw: dict[str, dict[str, bytes]] | None = None) -> str:
+    """A tar as ShardWriter writes it, but without validation; ``raw`` replaces some samples' files."""
+    with tarfile.open(path, "w") as tar:
+        for s in samples:
+            for suffix, data in (raw or {}).get(s["__key__"], encode(s)).items():
+                info = tarfile.TarInfo(f"{s['__key__']}.{suffix}")
+                info.size = len(data)
+                tar.addfile(info, io.BytesIO(data))
+        end = json.dumps({"samples": len(samples)}).encode()
+        info = tarfile.TarInfo("__end__")
+        info.size = len(end)
+        tar.addfile(info, io.BytesIO(end))
+    return str(path)
+
+
+def _bad_file(name: str, fn):
+    def make(sample: dict) -> dict[str, bytes]:
+        files = encode(sample)
+        arr = sample[name.split(".")[0]]
+        buf = io.BytesIO()
+        np.save(buf, fn(arr))
+        files[name] = buf.getvalue()
+        return files
+
+    return make
+
+
+TAR_CORRUPTIONS = [
+    ("bad dtype", _bad_file("cams.npy", lambda c: c.astype(np.float64)), "cams", "dtype float32"),
+    ("bad shape", _bad_file("depth.npy", lambda d: d[:2]), "depth", "expected shape"),
+    ("missing key", lambda s: {k: v for k, v in encode(s).items() if k != "K.npy"}, "K.npy", "missing required file"),
+    ("NaN camera", _bad_file("cams.npy", _nan_camera), "cams", "finite"),
+    ("non-invertible pose", _bad_file("cams.npy", _singular_pose), "cams", "not invertible"),
+]
+
+
+@pytest.mark.parametrize("name,make,field,expect", TAR_CORRUPTIONS, ids=[c[0] for c in TAR_CORRUPTIONS])
+def test_corrupt_sample_in_a_shard_fails_clearly_or_is_skipped_and_counted(tmp_path, samples, name, make, field, expect):
+    bad = samples[1]
+    url = _raw_shard(tmp_path / "train-000000.tar", samples[:3], {bad["__key__"]: make(bad)})
+    with pytest.raises(SampleError) as info:
+        list(iter_samples(url))
+    assert (info.value.shard, info.value.key, info.value.field) == (url, bad["__key__"], field)
+    assert url in str(info.value) and expect in str(info.value)
+    counter = SkipCounter()
+    kept = [s["__key__"] for s in iter_samples(url, skip_bad=True, counter=counter)]
+    assert kept == ["plane_0", "plane_2"] and counter.count == 1
+
+
+def _member_offset(path, name: str) -> int:
+    with tarfile.open(path) as tar:
+        return tar.getmember(name).offset
+
+
+@pytest.mark.parametrize("where", ["inside a member", "between samples", "before the end marker"])
+def test_truncated_tar_names_the_shard(tmp_path, samples, where):
+    """The sample being read when the tar ends cannot be proven complete, so it is dropped with the error."""
+    [url] = write_set(tmp_path, "train", samples[:3], samples_per_shard=3)
+    data = open(url, "rb").read()
+    cut = {
+        "inside a member": _member_offset(url, "plane_2.depth.npy") + 700,
+        "between samples": _member_offset(url, "plane_2.json"),
+        "before the end marker": _member_offset(url, "__end__"),
+    }[where]
+    open(url, "wb").write(data[:cut])
+    with pytest.raises(SampleError, match="truncated") as info:
+        list(iter_samples(url))
+    assert info.value.shard == url and info.value.field == "tar" and url in str(info.value)
+    complete = ["plane_0"] if where == "between samples" else ["plane_0", "plane_1"]
+    assert info.value.key == {"between samples": "plane_1"}.get(where, "plane_2")
+    counter = SkipCounter()
+    kept = [s["__key__"] for s in iter_samples([url, url], skip_bad=True, counter=counter)]
+    assert kept == complete * 2 and counter.count == 2
+
+
+def test_failing_pipe_command_is_a_shard_error(tmp_path):
+    with pytest.raises(SampleError, match="tar") as info:
+        list(iter_samples(f"pipe:cat {tmp_path}/missing.tar"))
+    assert "missing.tar" in info.value.shard
+
+
+def test_interrupted_writing_leaves_no_final_shard_and_no_index(tmp_path, samples):
+    write_set(tmp_path, "train", samples[:2], samples_per_shard=2)  # a previous, complete generation
+    assert (tmp_path / "index.json").is_file()
+    bad = dict(samples[3], cams=_nan_camera(samples[3]["cams"]))
+    with pytest.raises(SampleError):
+        with ShardWriter(tmp_path, "train", samples_per_shard=2) as writer:
+            assert not (tmp_path / "index.json").exists()  # the old index is invalidated first
+            writer.write(samples[2])
+            assert sorted(p.name for p in tmp_path.iterdir()) == ["train-000000.tar", "train-000000.tar.tmp"]
+            writer.write(bad)
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == ["train-000000.tar"] and not (tmp_path / "index.json").exists()
+    with pytest.raises(FileNotFoundError, match="index.json"):
+        read_index(tmp_path)
+
+
+def test_rewriting_a_set_removes_stale_shards(tmp_path, samples):
+    write_set(tmp_path, "train", samples, samples_per_shard=1)
+    urls = write_set(tmp_path, "train", samples[:2], samples_per_shard=1)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["index.json", "train-000000.tar", "train-000001.tar"]
+    assert read_index(tmp_path)["shards"] == [u.split("/")[-1] for u in urls]
+
+
+def test_writer_rejects_duplicate_keys_and_mixed_layouts(tmp_path, samples):
+    with pytest.raises(SampleError, match="duplicate key"):
+        with ShardWriter(tmp_path, "train") as writer:
+            writer.write(samples[0])
+            writer.write(samples[0])
+    with pytest.raises(SampleError, match="height"):
+        with ShardWriter(tmp_path, "train") as writer:
+            writer.write(samples[0])
+            writer.write(plane_sample("other", hw=(20, 24)))
+
+
+def test_evaluation_index_round_trip_and_checks(tmp_path):
+    entries = {"a": {"context": [0, 2], "target": [1], "overlap": 0.4, "tag": "medium"}, "b": None}
+    write_evaluation_index(tmp_path, entries)
+    assert read_evaluation_index(tmp_path) == entries
+    assert read_evaluation_index(tmp_path / "evaluation_index.json") == entries
+    with pytest.raises(ValueError, match="entry 'c'"):
+        write_evaluation_index(tmp_path, {"c": {"context": [0]}})
+    assert read_evaluation_index(tmp_path) == entries  # the failed write left the file alone
