@@ -1,0 +1,53 @@
+"""Rerun visualization: pure logging functions (``rerun_log``), PCA colours, atomic recording files."""
+
+from unisplat.viz.pca import pca_colors
+from unisplat.viz.recording import RecordingFile, archetypes, read_recording
+from unisplat.viz.rerun_log import (
+    CLASS_COLORS,
+    LSM_CLASSES,
+    class_annotation_context,
+    class_colors,
+    euler_zxy_to_quaternion_xyzw,
+    images_to_uint8,
+    log_boxes,
+    log_cameras,
+    log_depth,
+    log_depth_as_points,
+    log_gaussians,
+    log_labels,
+    log_mask,
+    log_pca_features,
+    log_points,
+    log_scalar_map,
+    log_scalars,
+    log_views,
+    patch_grid_hw,
+    wxyz_to_xyzw,
+)
+
+__all__ = [
+    "CLASS_COLORS",
+    "LSM_CLASSES",
+    "RecordingFile",
+    "archetypes",
+    "class_annotation_context",
+    "class_colors",
+    "euler_zxy_to_quaternion_xyzw",
+    "images_to_uint8",
+    "log_boxes",
+    "log_cameras",
+    "log_depth",
+    "log_depth_as_points",
+    "log_gaussians",
+    "log_labels",
+    "log_mask",
+    "log_pca_features",
+    "log_points",
+    "log_scalar_map",
+    "log_scalars",
+    "log_views",
+    "patch_grid_hw",
+    "pca_colors",
+    "read_recording",
+    "wxyz_to_xyzw",
+]
