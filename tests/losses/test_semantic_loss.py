@@ -1,0 +1,43 @@
+"""L_sem = 1 − cos (eq. 14) with zero-norm teacher pixels masked."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from unisplat.losses.semantic import semantic_distillation
+from unisplat.registry import LOSSES
+
+
+def features(*pixels: tuple[float, float]) -> torch.Tensor:
+    """[1, 1, 2, 1, n] from n 2-d pixel features."""
+    return torch.tensor(pixels).T.reshape(1, 1, 2, 1, len(pixels))
+
+
+def test_registered():
+    assert LOSSES.get("semantic_distillation") is semantic_distillation
+
+
+def test_hand_value_and_zero_norm_teacher_pixels_are_masked():
+    teacher = features((1.0, 0.0), (0.0, 2.0), (0.0, 0.0))
+    pred = features((3.0, 0.0), (1.0, 0.0), (-1.0, 0.0))
+    loss, valid = semantic_distillation(pred, teacher)
+    assert loss.item() == pytest.approx((0.0 + 1.0) / 2)  # the third pixel does not count
+    assert valid.tolist() == [[[[True, True, False]]]]
+    other, _ = semantic_distillation(features((3.0, 0.0), (1.0, 0.0), (5.0, 7.0)), teacher)
+    assert other.item() == pytest.approx(loss.item())
+
+
+def test_no_valid_pixel_gives_attached_zero():
+    pred = torch.randn(1, 2, 4, 3, 3, requires_grad=True)
+    loss, valid = semantic_distillation(pred, torch.zeros(1, 2, 4, 3, 3))
+    assert loss.item() == 0.0 and not valid.any() and loss.requires_grad
+
+
+def test_gradient_and_shape_check():
+    pred = torch.randn(2, 2, 8, 4, 4, requires_grad=True)
+    loss, _ = semantic_distillation(pred, torch.randn(2, 2, 8, 4, 4))
+    loss.backward()
+    assert pred.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="teacher"):
+        semantic_distillation(pred, torch.randn(2, 2, 8, 4, 5))
