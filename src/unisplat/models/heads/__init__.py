@@ -1,0 +1,17 @@
+"""Prediction heads: camera (coarse and final), Gaussian (coarse, anchor, children) and the DPT point head.
+
+Importing this package registers every head in ``unisplat.registry.HEADS``.
+"""
+
+from unisplat.models.heads.camera import CameraHead, initial_pose_encoding
+from unisplat.models.heads.gaussians import AnchorGaussianHead, ChildGaussianHead, CoarseGaussianHead
+from unisplat.models.heads.point import DPTPointHead
+
+__all__ = [
+    "CameraHead",
+    "initial_pose_encoding",
+    "CoarseGaussianHead",
+    "AnchorGaussianHead",
+    "ChildGaussianHead",
+    "DPTPointHead",
+]

@@ -1,0 +1,372 @@
+"""The evaluation protocols of a pretrained UniSplat checkpoint as one LightningModule (DESIGN §7; Tables 1,
+3, A1, A3): source-view OVSS / depth / NVS at C_final, target-view NVS / OVSS at ground-truth poses carried
+into the predicted frame, relative pose from C_final, C_coarse and PnP, and reconstruction time.
+
+``unisplat test --config configs/eval/synth.yaml --model.checkpoint CKPT``. The task holds no math: cameras
+come from :mod:`~unisplat.tasks.eval_views`, pose sources from :mod:`~unisplat.tasks.eval_pose`, every number
+from :class:`~unisplat.tasks.eval_scores.ProtocolScores`, the files from :mod:`~unisplat.tasks.eval_results`;
+the Rerun recording is the :class:`~unisplat.callbacks.eval_recording.EvalRecording` callback.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import lightning as L
+import torch
+from torch import Tensor
+
+from unisplat.geometry.camera import transform_points
+from unisplat.metrics import OVSS_CLASSES, ovss_predict, psnr
+from unisplat.models.text import build_text_encoder
+from unisplat.models.unisplat import UniSplat, decode_cameras, load_unisplat
+from unisplat.render import render
+from unisplat.tasks.eval_pose import POSE_SOURCES, PnPIntrinsics, PnPSettings, pnp_available, pose_sources
+from unisplat.tasks.eval_results import build_results, write_run_results
+from unisplat.tasks.eval_scores import ProtocolScores, overlap_tag, shared_lpips
+from unisplat.tasks.eval_views import ScaleMode, align_target_poses, target_cameras, target_scale
+from unisplat.types import Batch, Cameras, ModelOutput
+
+
+@dataclass
+class EvalStep:
+    """What one test batch produced, for the recording callback (kept only when it asks)."""
+
+    batch: Batch
+    output: ModelOutput
+    context_cameras: Cameras  # decoded C_final of the context views
+    target_cameras: Cameras | None  # ground-truth target poses in the predicted frame, GT intrinsics
+    gt_cameras: Cameras  # every ground-truth camera (context, then target) carried into the predicted frame
+    target_rgb: Tensor | None  # [b t 3 h w]
+    target_depth: Tensor | None  # [b t 1 h w]
+    source_labels: Tensor | None  # [b v h w] predicted class ids
+    target_labels: Tensor | None  # [b t h w]
+    scale: Tensor  # [b]
+    tags: list[str | None]
+
+
+class EvalProtocolTask(L.LightningModule):
+    """Evaluate a :class:`~unisplat.tasks.PretrainTask` checkpoint on the NVS / OVSS / depth / pose protocols.
+
+    Args:
+        checkpoint: the Lightning checkpoint; read in ``setup()``, which rebuilds the network from its saved
+            ``model_config`` and loads its weights (the model runs in eval mode: no masking).
+        text_encoder: ``TEXT_ENCODERS`` name for the OVSS prompts; it must be the encoder of the teacher
+            features the model was trained on (checked against the test split's ``index.json`` when it says).
+            None switches OVSS off (e.g. RealEstate10K has no labels).
+        classes: OVSS class names = prompts, label k >= 1 is ``classes[k - 1]`` (LSM's eight by default).
+        target_scale: scale of the ground-truth target poses in the predicted frame: ``baseline`` (predicted /
+            ground-truth context baseline) or ``depth`` (median rendered / ground-truth context depth).
+        depth_align: depth-metric alignment, ``median`` (per image) or ``none``.
+        pose_alignment: NoPoSplat's test-time target-pose alignment before scoring target views.
+        pose_alignment_steps: Adam steps of the alignment.
+        pose_alignment_lr: Adam learning rate of the alignment.
+        pose_alignment_lpips_weight: LPIPS weight in the alignment loss (used when LPIPS is available).
+        pnp: score PnP-RANSAC poses of G_geo / G_anchor / G_app (needs OpenCV, else reported unavailable).
+        pnp_min_opacity: Gaussians with opacity above this take part in PnP.
+        pnp_reprojection_px: RANSAC inlier threshold in pixels at the model resolution.
+        pnp_iterations: RANSAC iterations.
+        pnp_intrinsics: ``predicted`` (the source's decoded K) or ``gt`` intrinsics for PnP.
+        use_lpips: LPIPS(VGG): None = when its weights are in ``$TORCH_HOME/hub/checkpoints``, True = required,
+            False = off.
+        results_dir: where results.json / results.md (and the recording) go; default the trainer's log dir.
+        record: write the Rerun evaluation recording (``<results_dir>/eval_recording.rrd``).
+        record_scenes: scenes in the recording (the first ones).
+        timing_warmup: run one untimed forward pass before the first timed one.
+        print_results: print the Markdown tables when the run ends.
+    """
+
+    def __init__(
+        self,
+        checkpoint: str,
+        text_encoder: str | None = "builtin",
+        classes: list[str] | None = None,
+        target_scale: ScaleMode = "baseline",
+        depth_align: Literal["median", "none"] = "median",
+        pose_alignment: bool = False,
+        pose_alignment_steps: int = 100,
+        pose_alignment_lr: float = 5e-3,
+        pose_alignment_lpips_weight: float = 0.05,
+        pnp: bool = True,
+        pnp_min_opacity: float = 0.3,
+        pnp_reprojection_px: float = 2.0,
+        pnp_iterations: int = 1000,
+        pnp_intrinsics: PnPIntrinsics = "predicted",
+        use_lpips: bool | None = None,
+        results_dir: str | None = None,
+        record: bool = True,
+        record_scenes: int = 8,
+        timing_warmup: bool = True,
+        print_results: bool = True,
+    ) -> None:
+        super().__init__()
+        if target_scale not in ("baseline", "depth") or depth_align not in ("median", "none"):
+            raise ValueError(
+                f"EvalProtocolTask: target_scale must be 'baseline' or 'depth' and depth_align 'median' or 'none', "
+                f"got {target_scale!r}, {depth_align!r}"
+            )
+        self.save_hyperparameters()
+        self.classes = tuple(classes) if classes is not None else OVSS_CLASSES
+        self.pnp_settings = None
+        if pnp:
+            self.pnp_settings = PnPSettings(
+                pnp_min_opacity, pnp_reprojection_px, pnp_iterations, intrinsics=pnp_intrinsics
+            )
+        self.model: UniSplat | None = None
+        self.scores: ProtocolScores | None = None
+        self.results_path: Path | None = None
+        self.results: dict[str, Any] | None = None
+        self.keep_last_output = False  # raised by the recording callback on the batches it logs
+        self.last_eval: EvalStep | None = None
+
+    # ---- set-up -------------------------------------------------------------------------------------------
+    def setup(self, stage: str) -> None:
+        """Rebuild the model from the checkpoint, embed the prompts, build the metrics, resolve the results dir."""
+        if self.model is None:
+            self.model = load_unisplat(self.hparams.checkpoint, map_location="cpu").eval().requires_grad_(False)
+        self.register_buffer("text_embeddings", self._prompt_embeddings(), persistent=False)
+        if self.scores is None:
+            self.scores = ProtocolScores(self.classes, self.hparams.depth_align, shared_lpips(self.hparams.use_lpips))
+        out = self.hparams.results_dir
+        if out is None and self._trainer is not None:
+            out = self.trainer.log_dir or self.trainer.default_root_dir  # every rank asks (rank 0 broadcasts)
+        self.results_path = Path(out) if out is not None else Path("eval_results")
+
+    def _prompt_embeddings(self) -> Tensor | None:
+        """The class prompts through the text encoder (None with OVSS off), checked against model and data."""
+        if self.hparams.text_encoder is None:
+            return None
+        encoder = build_text_encoder(self.hparams.text_encoder)
+        embeddings = encoder.encode(list(self.classes)).float()
+        width = self.model.sem_expand.out_channels
+        if embeddings.shape[-1] != width:
+            raise ValueError(
+                f"EvalProtocolTask: text encoder {self.hparams.text_encoder!r} gives {embeddings.shape[-1]}-d prompts "
+                f"but the model expands semantics to {width} dims (its teacher's); use the teacher's text encoder"
+            )
+        self._check_data(encoder)
+        return embeddings
+
+    def _test_index(self) -> dict[str, Any] | None:
+        """The test split's ``index.json`` when the datamodule has a root holding one."""
+        dm = getattr(self._trainer, "datamodule", None) if self._trainer is not None else None
+        root = getattr(dm, "root", None)
+        if root is None or not (Path(root) / "test" / "index.json").is_file():
+            return None
+        from unisplat.data.shards import read_index
+
+        return read_index(Path(root) / "test")
+
+    def _check_data(self, encoder) -> None:
+        index = self._test_index()
+        if index is None:
+            return
+        version = index.get("text_encoder_version")
+        if version is not None and version != encoder.version:
+            raise ValueError(
+                f"EvalProtocolTask: the test split's teacher semantics come from text encoder {version!r}, "
+                f"text_encoder={self.hparams.text_encoder!r} is {encoder.version!r}"
+            )
+        if list(index["classes"]) != list(self.classes):
+            raise ValueError(
+                f"EvalProtocolTask: the test split's classes {index['classes']} are not classes={list(self.classes)}"
+            )
+
+    def configure_callbacks(self):
+        """The Rerun evaluation recording when ``record`` is on (visualisation lives in the callback)."""
+        if not self.hparams.record:
+            return []
+        from unisplat.callbacks.eval_recording import EvalRecording
+
+        return [EvalRecording(max_scenes=self.hparams.record_scenes)]
+
+    def on_test_epoch_start(self) -> None:
+        self.scores.reset()
+
+    # ---- the protocol -------------------------------------------------------------------------------------
+    def reconstruct(self, images: Tensor, warmup: bool = False) -> tuple[ModelOutput, float]:
+        """The feed-forward pass on the context images and its wall time (synchronised on GPU)."""
+        if warmup:
+            self.model(images)
+        if images.device.type == "cuda":
+            torch.cuda.synchronize(images.device)
+        start = time.perf_counter()
+        output = self.model(images)
+        if images.device.type == "cuda":
+            torch.cuda.synchronize(images.device)
+        return output, time.perf_counter() - start
+
+    def test_step(self, batch: Batch, batch_idx: int) -> None:
+        ctx, tgt = batch.context(), batch.target()
+        b = ctx.images.shape[0]
+        valid = batch.valid.to(self.device) if batch.valid is not None else ctx.images.new_ones(b, dtype=torch.bool)
+        tags = [overlap_tag(o) for o in (batch.overlap or [None] * b)]
+        output, seconds = self.reconstruct(ctx.images, warmup=batch_idx == 0 and self.hparams.timing_warmup)
+        self.scores.update_time(seconds / b, int(valid.sum()))
+        context_cams = decode_cameras(output.cams_final[-1], ctx.hw)
+        source_labels = self._score_source(ctx, output, context_cams, valid)
+        scale = target_scale(
+            self.hparams.target_scale, context_cams, ctx.cameras, output.render_depth[:, :, 0], ctx.depth
+        )
+        targets = self._score_target(tgt, output, context_cams, batch, scale, valid, tags) if tgt.num_views else None
+        errors = self._score_pose(ctx, output, valid, tags)
+        self._add_records(batch, valid, tags, scale, seconds / b, targets, errors)
+        if self.keep_last_output:
+            rgb, depth, labels, cams = targets if targets is not None else (None, None, None, None)
+            self.last_eval = EvalStep(
+                batch=batch, output=output, context_cameras=context_cams, target_cameras=cams,
+                gt_cameras=target_cameras(context_cams, batch.cameras, 0, scale), target_rgb=rgb, target_depth=depth,
+                source_labels=source_labels, target_labels=labels, scale=scale, tags=tags,
+            )  # fmt: skip
+
+    def _predict_labels(self, semantics: Tensor, out_hw: tuple[int, int]) -> Tensor:
+        """Class ids 1..K from expanded semantic features [b v c h/2 w/2] (cosine with the prompts)."""
+        return ovss_predict(semantics, self.text_embeddings, out_hw)
+
+    def _score_source(self, ctx: Batch, output: ModelOutput, cams: Cameras, valid: Tensor) -> Tensor | None:
+        """Source views at C_final: NVS, OVSS, depth (ED of G_app and z of P^v in C_final^v)."""
+        b, v, h, w, _ = output.points.shape
+        point_depth = transform_points(cams.viewmats, output.points.float().reshape(b, v, h * w, 3))[..., 2]
+        labels = None
+        if ctx.labels is not None and self.text_embeddings is not None:
+            labels = self._predict_labels(output.sem_expanded, ctx.labels.shape[-2:])
+        self.scores.update_source(
+            valid, rgb=output.render_rgb, gt_rgb=ctx.images, labels=labels, gt_labels=ctx.labels,
+            rendered_depth=output.render_depth[:, :, 0], point_depth=point_depth.reshape(b, v, h, w),
+            gt_depth=ctx.depth,
+        )  # fmt: skip
+        return labels
+
+    def _score_target(
+        self,
+        tgt: Batch,
+        output: ModelOutput,
+        context_cams: Cameras,
+        batch: Batch,
+        scale: Tensor,
+        valid: Tensor,
+        tags: list[str | None],
+    ) -> tuple[Tensor, Tensor | None, Tensor | None, Cameras]:
+        """Target views at ground-truth poses in the predicted frame (optionally pose-aligned): NVS and OVSS.
+        Returns the renders (rgb, depth), the predicted labels and the cameras."""
+        cams = target_cameras(context_cams, batch.cameras, batch.n_context, scale)
+        if self.hparams.pose_alignment:
+            lpips_net = self.scores.source_nvs.lpips_net
+            cams = align_target_poses(
+                output.g_app, cams, tgt.images, self.hparams.pose_alignment_steps, self.hparams.pose_alignment_lr,
+                lpips_net, self.hparams.pose_alignment_lpips_weight,
+            )  # fmt: skip
+        app = render(output.g_app, cams, channels=("rgb",), mode="RGB+ED")
+        rgb = app.features["rgb"]
+        labels = None
+        if tgt.labels is not None and self.text_embeddings is not None:
+            sem = render(output.g_sem, cams, channels=("sem",), mode="RGB").features["sem"]
+            labels = self._predict_labels(self.model.expand_semantics(sem), tgt.labels.shape[-2:])
+        self.scores.update_target(valid, tags, rgb, tgt.images, labels, tgt.labels)
+        return rgb, app.depth, labels, cams
+
+    def _score_pose(
+        self, ctx: Batch, output: ModelOutput, valid: Tensor, tags: list[str | None]
+    ) -> dict[str, tuple[Tensor, Tensor] | None]:
+        """Relative pose T₀→₁ of every pose source against the ground truth."""
+        if ctx.num_views < 2:
+            return {}
+        poses = pose_sources(output, ctx.hw, ctx.cameras.Ks, self.pnp_settings)
+        gt = ctx.cameras.viewmats[:, :2]
+        return {name: self.scores.update_pose(name, valid, tags, poses[name], gt) for name in POSE_SOURCES}
+
+    def _add_records(
+        self,
+        batch: Batch,
+        valid: Tensor,
+        tags: list[str | None],
+        scale: Tensor,
+        seconds: float,
+        targets: tuple | None,
+        errors: dict[str, tuple[Tensor, Tensor] | None],
+    ) -> None:
+        """One record per valid scene: its views, target scale, time, target PSNRs and pose errors."""
+        target_psnr = psnr(targets[0].float().clamp(0, 1), batch.target().images) if targets is not None else None
+        for i, key in enumerate(batch.keys):
+            if not bool(valid[i]):
+                continue
+            pose = {
+                name: None if e is None else {"rot_deg": float(e[0][i]), "trans_deg": float(e[1][i])}
+                for name, e in errors.items()
+            }
+            self.scores.add_record({
+                "key": key,
+                "overlap": batch.overlap[i] if batch.overlap is not None else None,
+                "tag": tags[i],
+                "context_views": batch.view_ids[i, : batch.n_context].tolist(),
+                "target_views": batch.view_ids[i, batch.n_context :].tolist(),
+                "target_scale": float(scale[i]),
+                "recon_time_s": seconds,
+                "target_psnr": None if target_psnr is None else target_psnr[i].tolist(),
+                "pose": pose,
+            })  # fmt: skip
+
+    # ---- results ------------------------------------------------------------------------------------------
+    def on_test_epoch_end(self) -> None:
+        """Compute every number (all ranks), write results.json / results.md on rank 0 and print the tables."""
+        scores = self.scores.compute()
+        scenes = self.scores.gathered_records()
+        self._log_summary(scores)
+        if not self.trainer.is_global_zero:
+            return
+        results = build_results(
+            scores, self.protocol(), self.hparams.checkpoint, self.data_info(), self.model.config, scenes
+        )
+        json_path, md_path, markdown = write_run_results(self.results_path, results)
+        self.results = results
+        if self.hparams.print_results:
+            print(f"\n{markdown}\nresults: {json_path}\n         {md_path}", flush=True)
+
+    def protocol(self) -> dict[str, Any]:
+        """The protocol options as written into results.json."""
+        return {
+            **{k: v for k, v in self.hparams.items() if k != "checkpoint"},
+            "classes": list(self.classes),
+            "pnp_available": pnp_available(),
+            "lpips": self.scores.lpips_status,
+        }
+
+    def data_info(self) -> dict[str, Any]:
+        """The evaluated data (from the datamodule when it tells) and the device."""
+        dm = getattr(self.trainer, "datamodule", None)
+        info: dict[str, Any] = {"device": str(self.device), "world_size": int(self.trainer.world_size)}
+        for name in ("root", "test_urls", "test_index", "image_size", "eval_batch_size"):
+            if dm is not None and name in getattr(dm, "hparams", {}):
+                info[name] = dm.hparams[name]
+        if dm is not None and hasattr(dm, "null_entries"):
+            info["null_entries"] = dm.null_entries.get("test", 0)
+        index = self._test_index()
+        if index is not None:
+            info["index"] = {k: index[k] for k in ("dataset", "samples", "views", "height", "width") if k in index}
+            info["index"]["text_encoder_version"] = index.get("text_encoder_version")
+        return info
+
+    def _log_summary(self, scores: dict[str, Any]) -> None:
+        """Headline numbers as test metrics (for the logger and ``trainer.test``'s return value)."""
+        flat = {
+            "recon_time_s": scores["recon_time_s"],
+            "target/psnr": scores["target"]["nvs"]["psnr"],
+            "target/ssim": scores["target"]["nvs"]["ssim"],
+            "target/lpips": scores["target"]["nvs"]["lpips"],
+            "target/miou": (scores["target"]["ovss"] or {}).get("miou"),
+            "source/miou": (scores["source"]["ovss"] or {}).get("miou"),
+            "source/depth_rel": scores["source"]["depth"]["rendered"]["rel"],
+            "source/depth_tau": scores["source"]["depth"]["rendered"]["tau"],
+        }
+        for source, groups in scores["pose"].items():
+            if groups is not None:
+                flat[f"pose/{source.replace(' ', '_')}/auc5"] = groups["overall"]["auc"][0]
+        for name, value in flat.items():
+            if value is not None and value == value:
+                self.log(f"test/{name}", float(value), sync_dist=True)  # equal on every rank (synced metrics)
+
+
+__all__ = ["EvalProtocolTask", "EvalStep"]

@@ -1,0 +1,152 @@
+"""UniSplat end to end on the tiny encoder: outputs, masks per switch, gradients per switch, overfitting."""
+
+import inspect
+
+import pytest
+import torch
+
+from unisplat.losses import UniSplatObjective
+from unisplat.models.masking import geometry_aware_mask, patch_importance
+from unisplat.models.unisplat import UniSplat
+
+from .tiny import tiny_batch, tiny_model
+
+# Table 5 rows and the mask knobs of Table 8: (model switches, objective switches)
+SWITCHES = {
+    "full": ({}, {}),
+    "enc_croco": ({"enc_mask": "croco", "enc_mask_ratio": 0.75}, {}),
+    "wo_dual_mask": ({"enc_mask": "none", "dec_mask": "none"}, {}),
+    "dec_mask_none": ({"dec_mask": "none"}, {}),
+    "wo_coarse_to_fine": ({"coarse_to_fine": False}, {}),
+    "wo_self_sup": ({}, {"lambda_rgb": 0.0}),
+    "wo_recalib": ({}, {"use_recalib_geo": False, "use_recalib_sem": False}),
+    "wo_sem": ({}, {"use_sem": False}),
+    "wo_geo": ({}, {"use_pose": False, "use_point": False}),
+    "no_local_gaussian_skip": ({"local_gaussian_skip": False}, {}),
+}
+# parameters a switch leaves without any signal (only the listed loss reads them)
+INACTIVE = {"wo_sem": ("sem_expand.",), "wo_dual_mask": ("decoder.mask_token",)}
+
+
+def objective(**kw) -> UniSplatObjective:
+    return UniSplatObjective(lambda_lpips=0.0, **kw)
+
+
+def test_forward_fills_every_output_field_with_finite_values():
+    model, batch = tiny_model().train(), tiny_batch(b=2, v=3)
+    out = model(batch.images, mask_seed=0)
+    b, v, h, w = 2, 3, 32, 32
+    n_geo = v * 16
+    assert len(out.cams_coarse) == len(out.cams_final) == 2
+    assert all(c.shape == (b, v, 9) for c in out.cams_coarse + out.cams_final)
+    assert out.g_geo.means.shape == (b, n_geo, 3) and out.g_geo.features["importance"].shape == (b, n_geo, 1)
+    assert out.g_anchor.means.shape == (b, n_geo, 3)
+    assert out.g_sem.means.shape == (b, n_geo * 2, 3) and out.g_app.means.shape == (b, n_geo * 4, 3)
+    assert out.importance.shape == (b, v, 1, h, w)
+    assert out.enc_mask.shape == out.dec_mask.shape == (b, v, 16)
+    assert out.render_rgb.shape == (b, v, 3, h, w) and out.render_depth.shape == (b, v, 1, h, w)
+    assert out.render_sem.shape == (b, v, 64, h, w) and out.sem_expanded.shape == (b, v, 16, h // 2, w // 2)
+    assert out.points.shape == (b, v, h, w, 3) and out.points_conf.shape == (b, v, h, w)
+    assert (out.points_conf >= 1).all()
+    assert out.tokens.shape == (b, v, 1 + 2 + 16 + 8, 96) and out.cls.shape == (b, 96)
+    for name in ("render_rgb", "render_depth", "render_sem", "sem_expanded", "points", "importance", "tokens", "cls"):
+        assert torch.isfinite(getattr(out, name)).all(), name
+    cams = out.extras["cameras_final"]
+    assert cams.hw == (h, w) and torch.isfinite(cams.viewmats).all()
+
+
+def test_bf16_autocast_gives_float32_outputs_and_finite_gradients():
+    model, batch = tiny_model().train(), tiny_batch(b=1)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(batch.images, mask_seed=0)
+        loss, _ = objective()(out, batch)
+    loss.backward()
+    for name in ("render_rgb", "render_depth", "render_sem", "points", "importance"):
+        assert getattr(out, name).dtype == torch.float32 and torch.isfinite(getattr(out, name)).all(), name
+    assert all(c.dtype == torch.float32 for c in out.cams_coarse + out.cams_final)
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_forward_takes_images_only():
+    params = list(inspect.signature(UniSplat.forward).parameters)
+    assert params == ["self", "images", "mask_seed"]
+
+
+def test_masks_in_training_follow_the_switches_and_eval_masks_nothing():
+    batch = tiny_batch(b=1, v=3)
+    model = tiny_model(enc_mask="croco", enc_mask_ratio=0.75, dec_mask_ratio=0.5).train()
+    out = model(batch.images, mask_seed=1)
+    assert not out.enc_mask[:, 0].any() and (out.enc_mask[:, 1:].sum(-1) == 12).all()
+    assert out.dec_mask.sum(-1).tolist() == [[8, 2, 2]]
+    want = geometry_aware_mask(patch_importance(out.importance, 8), out.enc_mask, 0.5)
+    assert torch.equal(out.dec_mask, want)
+    assert not tiny_model(dec_mask="none").train()(batch.images, mask_seed=1).dec_mask.any()
+    model.eval()
+    with torch.no_grad():
+        out = model(batch.images, mask_seed=1)
+    assert not out.enc_mask.any() and not out.dec_mask.any()
+
+
+def test_mask_seed_makes_training_passes_reproducible():
+    model, images = tiny_model().train(), tiny_batch(b=1).images
+    with torch.no_grad():
+        a, b, c = (model(images, mask_seed=s) for s in (3, 3, 4))
+    assert torch.equal(a.enc_mask, b.enc_mask) and torch.equal(a.render_rgb, b.render_rgb)
+    assert not torch.equal(a.enc_mask, c.enc_mask)
+
+
+def test_without_coarse_to_fine_the_anchors_render_everything():
+    model = tiny_model(coarse_to_fine=False)
+    assert not hasattr(model, "gaussian_sem") and not hasattr(model, "gaussian_app")
+    out = model.train()(tiny_batch(b=1).images, mask_seed=0)
+    assert out.g_sem is out.g_anchor and out.g_app is out.g_anchor
+    assert out.render_sem.shape == (1, 2, 64, 32, 32)
+
+
+def test_wrong_image_size_and_unknown_switches_raise():
+    model = tiny_model()
+    with pytest.raises(ValueError, match="images must be"):
+        model(torch.rand(1, 2, 3, 64, 64))
+    with pytest.raises(ValueError, match="enc_mask must be one of"):
+        tiny_model(enc_mask="block")
+    with pytest.raises(ValueError, match="dec_mask must be one of"):
+        tiny_model(dec_mask="random")
+
+
+@pytest.mark.parametrize("switch", list(SWITCHES))
+def test_every_active_parameter_gets_a_gradient_in_one_training_step(switch):
+    model_kw, objective_kw = SWITCHES[switch]
+    model, batch = tiny_model(**model_kw).train(), tiny_batch()
+    loss, _ = objective(**objective_kw)(model(batch.images, mask_seed=0), batch)
+    loss.backward()
+    inactive = INACTIVE.get(switch, ())
+    silent = [
+        n for n, p in model.named_parameters()
+        if not n.startswith(inactive) and (p.grad is None or not p.grad.abs().sum() > 0)
+    ]  # fmt: skip
+    assert not silent
+    for n, p in model.named_parameters():
+        if n.startswith(inactive):
+            assert p.grad is None or not p.grad.abs().sum() > 0, n
+
+
+# L_recalib_sem starts at its trivial minimum (the untrained semantic field is nearly constant, so the
+# rendered and reprojected features agree) and may rise while the field becomes informative.
+STARTS_AT_MINIMUM = {"loss/recalib_sem"}
+
+
+def test_overfits_one_batch_with_a_fixed_mask_seed():
+    model, batch, loss_fn = tiny_model().train(), tiny_batch(), objective()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=0.0)
+    history = []
+    for _ in range(40):
+        loss, logs = loss_fn(model(batch.images, mask_seed=0), batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        history.append({k: float(v) for k, v in logs.items() if k.startswith("loss/")})
+    assert {"loss/total", "loss/l1", "loss/sem", "loss/pose", "loss/point", "loss/imp"} <= set(history[0])
+    for term in set(history[0]) - STARTS_AT_MINIMUM:
+        first = sum(h[term] for h in history[:5]) / 5
+        last = sum(h[term] for h in history[-5:]) / 5
+        assert last < 0.7 * first, f"{term}: first-5 mean {first:.4f}, last-5 mean {last:.4f}"
