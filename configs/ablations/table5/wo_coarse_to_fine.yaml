@@ -1,0 +1,8 @@
+# Override config: stack it on a base pretraining config, e.g.
+#   unisplat fit --config configs/pretrain/tiny.yaml --config configs/ablations/table5/wo_coarse_to_fine.yaml
+# Table 5, row "w/o Coarse-to-Fine": G_anchor is rendered for RGB, depth and semantics.
+model:
+  init_args:
+    model:
+      init_args:
+        coarse_to_fine: false

@@ -1,0 +1,9 @@
+# Override config: stack it on a base pretraining config, e.g.
+#   unisplat fit --config configs/pretrain/tiny.yaml --config configs/ablations/table5/wo_dual_mask.yaml
+# Table 5, row "w/o Dual Mask": neither the encoder's random mask nor the geometry-aware decoder mask.
+model:
+  init_args:
+    model:
+      init_args:
+        enc_mask: none
+        dec_mask: none

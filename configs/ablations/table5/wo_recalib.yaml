@@ -1,0 +1,9 @@
+# Override config: stack it on a base pretraining config, e.g.
+#   unisplat fit --config configs/pretrain/tiny.yaml --config configs/ablations/table5/wo_recalib.yaml
+# Table 5, row "w/o L_recalib": no geometric or semantic recalibration term.
+model:
+  init_args:
+    objective:
+      init_args:
+        use_recalib_geo: false
+        use_recalib_sem: false

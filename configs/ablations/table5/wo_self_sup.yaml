@@ -1,0 +1,9 @@
+# Override config: stack it on a base pretraining config, e.g.
+#   unisplat fit --config configs/pretrain/tiny.yaml --config configs/ablations/table5/wo_self_sup.yaml
+# Table 5, row "w/o Self-sup.": no photometric reconstruction loss (lambda_rgb = lambda_LPIPS = 0).
+model:
+  init_args:
+    objective:
+      init_args:
+        lambda_rgb: 0.0
+        lambda_lpips: 0.0

@@ -1,0 +1,11 @@
+# Override config: stack it on a base pretraining config, e.g.
+#   unisplat fit --config configs/pretrain/tiny.yaml --config configs/ablations/table8/croco90_none.yaml
+# Table 8 (tab:ablation_mask_ratio): encoder mask croco (rho_e = 0.9), decoder mask none (rho_d = 0.0).
+model:
+  init_args:
+    model:
+      init_args:
+        enc_mask: croco
+        enc_mask_ratio: 0.9
+        dec_mask: none
+        dec_mask_ratio: 0.0

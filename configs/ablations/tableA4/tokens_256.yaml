@@ -1,0 +1,8 @@
+# Override config: stack it on a base pretraining config, e.g.
+#   unisplat fit --config configs/pretrain/tiny.yaml --config configs/ablations/tableA4/tokens_256.yaml
+# Table A4 (tab:ablation_token_num): N_g = 256 Gaussian latent tokens per view, a 16 x 16 grid of pixel cells.
+model:
+  init_args:
+    model:
+      init_args:
+        gaussian_grid: [16, 16]
