@@ -26,6 +26,9 @@ trainer:
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:
         logging_interval: step
+    - class_path: unisplat.callbacks.RerunTrainingView
+      init_args:
+        every_n_steps: 50
 model:
   class_path: unisplat.tasks.PretrainTask
   init_args:

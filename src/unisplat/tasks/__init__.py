@@ -1,5 +1,6 @@
-"""LightningModules that compose the parts: pretraining (and, in other modules, evaluation and downstream tasks)."""
+"""LightningModules that compose the parts: pretraining and the evaluation protocols."""
 
+from unisplat.tasks.eval_protocol import EvalProtocolTask, EvalStep
 from unisplat.tasks.pretrain import PretrainTask
 
-__all__ = ["PretrainTask"]
+__all__ = ["EvalProtocolTask", "EvalStep", "PretrainTask"]

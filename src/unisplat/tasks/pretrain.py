@@ -45,6 +45,8 @@ class PretrainTask(L.LightningModule):
         weight_decay: AdamW weight decay on weight matrices (not on norms, biases, tokens or embeddings).
         betas: AdamW betas.
         warmup_steps: linear warm-up steps.
+        warmup_fraction: warm-up as a fraction of the schedule's steps (e.g. 0.1 = 30 of 300 epochs);
+            overrides ``warmup_steps`` when set.
         total_steps: steps of the cosine schedule; None takes the trainer's estimated stepping batches.
         min_lr_ratio: the final learning rate as a fraction of ``lr``.
         fixed_mask_seed: draw the same training masks every step (overfitting checks); None = fresh masks.
@@ -61,6 +63,7 @@ class PretrainTask(L.LightningModule):
         total_steps: int | None = None,
         min_lr_ratio: float = 0.01,
         fixed_mask_seed: int | None = None,
+        warmup_fraction: float | None = None,
     ) -> None:
         super().__init__()
         if lr <= 0 or warmup_steps < 0 or not 0.0 <= min_lr_ratio <= 1.0:
@@ -75,8 +78,15 @@ class PretrainTask(L.LightningModule):
         for key in ("_instantiator", "_class_path"):
             self.hparams.pop(key, None)
         self.hparams["model_config"] = dict(model.config)
+        if warmup_fraction is not None and not 0.0 <= warmup_fraction < 1.0:
+            raise ValueError(f"PretrainTask: warmup_fraction must be in [0, 1), got {warmup_fraction}")
         self.model = model
         self.objective = objective
+        # Callbacks that look at one step's output (RerunTrainingView) set keep_last_output on the steps
+        # they log; the task then keeps that step's detached output and context batch, and nothing else.
+        self.keep_last_output = False
+        self.last_output: ModelOutput | None = None
+        self.last_batch: Batch | None = None
 
     def setup(self, stage: str) -> None:
         """Fail before the first step when a resource the objective needs is missing (LPIPS weights)."""
@@ -91,6 +101,8 @@ class PretrainTask(L.LightningModule):
         seed = self.hparams.fixed_mask_seed if stage == "train" else None
         output = self(context, mask_seed=seed)
         loss, logs = self.objective(output, context)
+        if stage == "train" and self.keep_last_output:
+            self.last_output, self.last_batch = output.detach(), context.detach()
         metrics = {f"{stage}/{k}": v.detach() for k, v in logs.items()}
         metrics.setdefault(f"{stage}/loss/total", loss.detach())
         metrics[f"{stage}/psnr"] = psnr_per_image(output.render_rgb, context.images)
@@ -126,6 +138,8 @@ class PretrainTask(L.LightningModule):
             if not math.isfinite(total):
                 raise ValueError("PretrainTask: set total_steps (no trainer max_steps/max_epochs to infer it from)")
         warmup, floor = self.hparams.warmup_steps, self.hparams.min_lr_ratio
+        if self.hparams.warmup_fraction is not None:
+            warmup = int(round(self.hparams.warmup_fraction * total))
         schedule = torch.optim.lr_scheduler.LambdaLR(
             opt, lambda step: warmup_cosine(step, warmup, int(total), floor)
         )
