@@ -40,8 +40,12 @@ def list_components() -> str:
     return "\n".join(f"{r.name:<{width}}  {', '.join(r.names()) or '(none)'}" for r in ALL_REGISTRIES)
 
 
-def run_lightning(argv: Sequence[str]) -> None:
-    """LightningCLI in subclass mode: one CLI for every LightningModule and DataModule."""
+def make_cli(argv: Sequence[str], run: bool = True):
+    """LightningCLI in subclass mode: one CLI for every LightningModule and DataModule.
+
+    With ``run=False`` the configuration is parsed and model, data module and trainer are instantiated
+    without running a subcommand (argv then holds no subcommand); the config tests use this.
+    """
     from lightning.pytorch.cli import LightningCLI
 
     for name in TASK_MODULES:
@@ -51,13 +55,14 @@ def run_lightning(argv: Sequence[str]) -> None:
         def after_fit(self) -> None:
             _print_fit_summary(self.trainer, self.config)
 
-    UniSplatCLI(
+    return UniSplatCLI(
         model_class=None,
         datamodule_class=None,
         subclass_mode_model=True,
         subclass_mode_data=True,
         save_config_kwargs={"overwrite": True},
         args=list(argv),
+        run=run,
         auto_configure_optimizers=False,
     )
 
@@ -97,7 +102,7 @@ def main(argv: Sequence[str] | None = None) -> None:
 
         grid_main(rest)
     elif command in LIGHTNING_COMMANDS:
-        run_lightning(argv)
+        make_cli(argv)
     else:
         print(f"unisplat: unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
         raise SystemExit(2)

@@ -108,6 +108,23 @@ def test_training_batch_fields(root):
     assert batch.context().images.shape[1] == 2 and batch.target().images.shape[1] == 2
 
 
+def test_context_view_count_varies_per_batch_within_the_range(root):
+    def counts(seed: int) -> list[int]:
+        dm = MultiViewDataModule(root=str(root), batch_size=2, n_context=1, n_context_max=3, n_target=1,
+                                 batches_per_epoch=12, image_size=(8, 12), seed=seed)
+        out = []
+        for batch in dm.train_dataloader():
+            assert batch.images.shape[1] == batch.n_context + 1 and batch.view_ids.shape[1] == batch.n_context + 1
+            torch.testing.assert_close(batch.cameras.viewmats[:, 0], torch.eye(4).expand(2, 4, 4), atol=1e-6, rtol=0)
+            out.append(batch.n_context)
+        return out
+
+    first = counts(seed=3)
+    assert set(first) == {1, 2, 3} and first == counts(seed=3)
+    with pytest.raises(ValueError, match="n_context_max"):
+        MultiViewDataModule(root=str(root), n_context=3, n_context_max=2)
+
+
 def test_bad_shards_fail_clearly_or_are_skipped_and_counted(tmp_path):
     urls = write_set(tmp_path / "train", "train", [plane_sample(f"t_{i}", seed=i) for i in range(4)], 2)
     data = Path(urls[1]).read_bytes()

@@ -59,8 +59,10 @@ class ClipStream(IterableDataset):
         skip_bad: bool = False,
         counter: SkipCounter | None = None,
         num_classes: int = len(CLASSES),
+        context_range: tuple[int, int] | None = None,
     ) -> None:
         super().__init__()
+        self.context_range = context_range
         self.urls, self.sampler, self.batch_size, self.image_size = urls, sampler, batch_size, image_size
         self.rank, self.world_size = rank, world_size
         self.resampled, self.shardshuffle, self.shuffle_buffer, self.seed = resampled, shardshuffle, shuffle_buffer, seed
@@ -104,6 +106,7 @@ class ClipStream(IterableDataset):
             yield self._read(iter(order))
 
     def _random_clips(self, worker: int, num_workers: int) -> Iterator[dict]:
+        clips_made = 0
         for repeat, stream in enumerate(self._passes(worker, num_workers)):
             if self.shuffle_buffer > 1:
                 rng = self._rng(worker, "buffer", repeat)
@@ -112,7 +115,8 @@ class ClipStream(IterableDataset):
             for sample in stream:
                 got = True
                 try:
-                    selection = self.sampler(sample["__key__"], int(sample["meta"]["views"]), self.epoch)
+                    n_context = self._batch_context_views(worker, clips_made)
+                    selection = self.sampler(sample["__key__"], int(sample["meta"]["views"]), self.epoch, n_context)
                 except ValueError as err:
                     bad = SampleError(sample.get("__url__", "?"), sample["__key__"], "views", str(err))
                     if not self.skip_bad:
@@ -120,9 +124,18 @@ class ClipStream(IterableDataset):
                     if self.counter is not None:
                         self.counter.add(bad)
                     continue
+                clips_made += 1
                 yield self._clip(sample, selection)
             if not got:
                 return
+
+    def _batch_context_views(self, worker: int, clips_made: int) -> int | None:
+        """Context views for the batch this clip falls in: one uniform draw from ``context_range`` per batch
+        (every clip of a batch gets the same count, so it collates); None = the sampler's fixed count."""
+        if self.context_range is None:
+            return None
+        lo, hi = self.context_range
+        return self._rng(worker, "views", clips_made // self.batch_size).randint(lo, hi)
 
     def rank_items(self) -> list[tuple[str, bool]]:
         """This rank's (key, valid) list in index mode, padded with invalid repeats to the same length on all ranks."""
@@ -245,6 +258,8 @@ class MultiViewDataModule(L.LightningDataModule):
             aspect ratio and resized. Default: the shards' native resolution.
         n_context: context views per clip for the ``random`` sampler.
         n_target: target views per clip for the ``random`` sampler.
+        n_context_max: train with a varying number of context views: each training batch draws its count
+            uniformly from [n_context, n_context_max] (the paper's 2–8 views). None: always ``n_context``.
         train_sampler: view sampler of the training split, ``random`` or ``index``.
         val_sampler: view sampler of the validation split.
         test_sampler: view sampler of the test split (and predict).
@@ -277,6 +292,7 @@ class MultiViewDataModule(L.LightningDataModule):
         image_size: tuple[int, int] | None = None,
         n_context: int = 2,
         n_target: int = 1,
+        n_context_max: int | None = None,
         train_sampler: Literal["random", "index"] = "random",
         val_sampler: Literal["random", "index"] = "index",
         test_sampler: Literal["random", "index"] = "index",
@@ -307,6 +323,9 @@ class MultiViewDataModule(L.LightningDataModule):
         self.batch_size, self.eval_batch_size = batch_size, eval_batch_size or batch_size
         self.num_workers, self.image_size = num_workers, tuple(image_size) if image_size is not None else None
         self.n_context, self.n_target = n_context, n_target
+        if n_context_max is not None and n_context_max < n_context:
+            raise ValueError(f"MultiViewDataModule: n_context_max ({n_context_max}) < n_context ({n_context})")
+        self.n_context_max = n_context_max
         self.resampled, self.batches_per_epoch = resampled, batches_per_epoch
         self.shuffle_buffer, self.shardshuffle, self.seed = shuffle_buffer, shardshuffle, seed
         self.skip_bad, self.synthetic = skip_bad, synthetic
@@ -378,6 +397,7 @@ class MultiViewDataModule(L.LightningDataModule):
             urls, sampler, batch_size, self.image_size, rank, world, resampled=resampled,
             shardshuffle=train and self.shardshuffle, shuffle_buffer=self.shuffle_buffer if train else 0,
             seed=self.seed, skip_bad=self.skip_bad, counter=counter, num_classes=num_classes,
+            context_range=(self.n_context, self.n_context_max) if train and self.n_context_max else None,
         )  # fmt: skip
         if stream.index_mode:
             return EpochLoader(stream, stream.num_index_batches(self.num_workers), self.num_workers, repeat=False)

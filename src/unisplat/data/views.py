@@ -66,13 +66,15 @@ class RandomViewSampler:
             raise ValueError(f"RandomViewSampler: need n_context >= 1 and n_target >= 0, got {n_context}, {n_target}")
         self.n_context, self.n_target, self.seed = n_context, n_target, seed
 
-    def __call__(self, key: str, num_views: int, epoch: int = 0) -> ViewSelection:
-        if num_views < max(self.n_context, self.n_target):
+    def __call__(self, key: str, num_views: int, epoch: int = 0, n_context: int | None = None) -> ViewSelection:
+        """Draw the clip's views; ``n_context`` overrides the sampler's count (variable views per batch)."""
+        n_context = self.n_context if n_context is None else n_context
+        if num_views < max(n_context, self.n_target):
             raise ValueError(
-                f"sample {key!r} has {num_views} views, fewer than n_context={self.n_context} / n_target={self.n_target}"
+                f"sample {key!r} has {num_views} views, fewer than n_context={n_context} / n_target={self.n_target}"
             )
         rng = clip_rng(self.seed, epoch, key)
-        context = np.sort(rng.choice(num_views, self.n_context, replace=False))
+        context = np.sort(rng.choice(num_views, n_context, replace=False))
         rest = np.setdiff1d(np.arange(num_views), context)
         pool = rest if len(rest) >= self.n_target else np.arange(num_views)
         target = np.sort(rng.choice(pool, self.n_target, replace=False))
