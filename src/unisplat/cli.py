@@ -18,7 +18,7 @@ Training and evaluation (LightningCLI; any LightningModule / DataModule by class
 Data and tools:
   data synth    generate the built-in synthetic dataset      (unisplat data synth --help)
   data inspect  validate shards, print their schema, write a Rerun recording
-  list          the registered components (encoders, heads, renderers, losses, teachers, text encoders)
+  list          the registered components (encoders, heads, renderers, losses, text encoders)
   grid          run an ablation grid of configs               (unisplat grid --help)
 
 `unisplat <command> --help` describes each command's options.

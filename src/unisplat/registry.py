@@ -1,4 +1,4 @@
-"""A tiny string registry: short names for encoders, heads, renderers, losses, teachers, text encoders."""
+"""A tiny string registry: short names for encoders, heads, renderers, losses and text encoders."""
 
 from __future__ import annotations
 
@@ -57,16 +57,14 @@ ENCODERS = Registry("encoders")
 HEADS = Registry("heads")
 RENDERERS = Registry("renderers")
 LOSSES = Registry("losses")
-TEACHERS = Registry("teachers")
 TEXT_ENCODERS = Registry("text_encoders")
 
-ALL_REGISTRIES = (ENCODERS, HEADS, RENDERERS, LOSSES, TEACHERS, TEXT_ENCODERS)
+ALL_REGISTRIES = (ENCODERS, HEADS, RENDERERS, LOSSES, TEXT_ENCODERS)
 
-# Modules whose import fills the registries (``unisplat list`` imports them; each may not exist yet).
+# Modules whose import fills the registries (``unisplat list`` imports them).
 COMPONENT_MODULES = (
     "unisplat.render",
-    "unisplat.models",
+    "unisplat.models.unisplat",
     "unisplat.losses",
     "unisplat.models.text",
-    "unisplat.data.teachers",
 )

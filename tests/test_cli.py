@@ -1,0 +1,45 @@
+"""The `unisplat` command: quick help, registered components, data commands, fit end to end."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+import pytest
+
+from unisplat.cli import list_components, main
+
+
+def test_help_answers_quickly_without_heavy_imports():
+    start = time.perf_counter()
+    out = subprocess.run(
+        [sys.executable, "-c", "import sys; from unisplat.cli import main; main(['--help']); "
+         "print('torch' in sys.modules, 'lightning' in sys.modules)"],
+        capture_output=True, text=True, check=True,
+    ).stdout
+    assert "fit" in out and "data synth" in out and "list" in out
+    assert out.strip().endswith("False False"), "--help must not import torch or lightning"
+    assert time.perf_counter() - start < 10
+
+
+def test_list_names_every_registry_and_core_component():
+    text = list_components()
+    for name in ("encoders", "heads", "renderers", "losses", "text_encoders", "vit_tiny_test", "vit_large",
+                 "gaussian_coarse", "camera", "torch", "builtin"):
+        assert name in text, name
+
+
+def test_unknown_command_exits_with_usage(capsys):
+    with pytest.raises(SystemExit) as err:
+        main(["frobnicate"])
+    assert err.value.code == 2 and "unknown command" in capsys.readouterr().err
+
+
+def test_data_synth_then_inspect(tmp_path, capsys):
+    main(["data", "synth", "--out", str(tmp_path), "--scenes", "3", "--eval-scenes", "2", "--res", "32",
+          "--splits", "train", "test"])
+    assert (tmp_path / "train" / "index.json").is_file() and (tmp_path / "test" / "evaluation_index.json").is_file()
+    main(["data", "inspect", str(tmp_path / "train"), "--rerun", str(tmp_path / "train.rrd")])
+    out = capsys.readouterr().out
+    assert "3 valid" in out and (tmp_path / "train.rrd").is_file()
