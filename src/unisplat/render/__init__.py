@@ -1,0 +1,10 @@
+"""Differentiable Gaussian splatting (DESIGN §6): ``rasterize`` (gsplat layout) and ``render`` (shared types).
+
+Importing this package registers the renderers ``torch`` and ``gsplat`` in ``unisplat.registry.RENDERERS``.
+"""
+
+from unisplat.render.rasterize import rasterize
+from unisplat.render.render import render
+from unisplat.render.renderers import GsplatRenderer, SplatRenderer, TorchSplatRenderer
+
+__all__ = ["rasterize", "render", "SplatRenderer", "TorchSplatRenderer", "GsplatRenderer"]
