@@ -61,7 +61,7 @@ def make_cli(argv: Sequence[str], run: bool = True):
         subclass_mode_model=True,
         subclass_mode_data=True,
         save_config_kwargs={"overwrite": True},
-        args=list(argv),
+        args=None if list(argv) == sys.argv[1:] else list(argv),  # None: LightningCLI reads sys.argv itself
         run=run,
         auto_configure_optimizers=False,
     )
