@@ -1,15 +1,28 @@
 # UniSplat tiny CPU pretraining (DESIGN §5 "Tiny CPU configuration"):
 # 64² images, 2 context views, patch 8, width 96, 2 + 2 alternating encoder blocks, 2 decoder blocks,
-# N_g = 64 (8×8), K_s = K_a = 4, batch 4, λ_LPIPS = 0. About a second per step on 2 cores; 250 steps
-# (capped at 6 minutes). The synthetic set is generated under data/synth on first use.
+# N_g = 64 (8×8), K_s = K_a = 4, batch 4, λ_LPIPS = 0. About 0.75 s per step on 2 idle cores; 300 steps
+# (capped at 5.5 minutes). The synthetic set is generated under data/synth on first use.
 #   unisplat fit --config configs/pretrain/tiny.yaml
+# Settings that make this budget learn (measured with tools/bench/learning_report.py; the paper config keeps
+# the DESIGN defaults):
+# - use_recalib_geom / lambda_recalib_geom 0.1: without a term tying G_app's rendered depth to the point
+#   head, the rendered depth drifts off the scene (median 0.9 → 3.4× the true depth in 300 steps), the
+#   occlusion test of L_recalib then accepts no pixel (valid fraction 0.05 → 0) and L_recalib does nothing.
+#   With it the rendered depth stays at 0.95–1.06× and the valid fraction at 0.3–0.6.
+# - camera_flow: the camera heads alone never learn the relative pose here (their C_final rotation error
+#   equals the identity pose's to 0.01° after 600 pose-only steps; an early-fusion CNN does no better in
+#   1,400), so cross-view flow tokens hand them the patch matching (val rotation 32.2° → 29.1° at 300 steps).
+# - recalib_pose_grad false: the recalibration's camera gradient is ~25× L_pose's at initialisation and
+#   holds the cameras near the mean pose; with it detached the val rotation error is 25.2° at 300 steps.
+# - enc/dec mask ratio 0.25 (paper 0.5/0.5): the decoder then sees 56% of the patches instead of 25%;
+#   val context PSNR at 300 steps 13.7 → 14.6 dB (the masking and its geometry-aware decoder mask stay on).
 seed_everything: 0
 trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_steps: 250
-  max_time: "00:00:06:00"
+  max_steps: 300
+  max_time: "00:00:05:30"
   limit_val_batches: 2
   log_every_n_steps: 10
   num_sanity_val_steps: 0
@@ -51,10 +64,11 @@ model:
         sem_children: 4
         app_children: 4
         enc_mask: random
-        enc_mask_ratio: 0.5
+        enc_mask_ratio: 0.25
         dec_mask: geometry
-        dec_mask_ratio: 0.5
+        dec_mask_ratio: 0.25
         coarse_to_fine: true
+        camera_flow: true
         sem_dim: 64
         teacher_sem_dim: 64
         init_depth: 2.0
@@ -63,10 +77,13 @@ model:
       class_path: unisplat.losses.UniSplatObjective
       init_args:
         lambda_lpips: 0.0
+        use_recalib_geom: true
+        lambda_recalib_geom: 0.1
+        recalib_pose_grad: false
     lr: 1.0e-3
     weight_decay: 0.05
     warmup_steps: 20
-    total_steps: 250
+    total_steps: 300
     min_lr_ratio: 0.05
 data:
   class_path: unisplat.data.datamodule.MultiViewDataModule

@@ -160,3 +160,22 @@ def test_missing_inputs_raise_naming_the_switch():
                use_recalib_sem=False, use_imp=False)  # fmt: skip
     with pytest.raises(ValueError, match="switched off"):
         UniSplatObjective(**off)(output, batch)
+
+
+def test_recalibration_can_leave_the_cameras_to_the_pose_loss():
+    batch = clip_batch()
+    only_recalib = dict(use_lpips=False, use_rgb=False, use_sem=False, use_pose=False, use_point=False,
+                        use_imp=False, use_recalib_geom=True)  # fmt: skip
+    values = []
+    for pose_grad in (True, False):
+        output = model_output(batch)
+        total, _ = UniSplatObjective(recalib_pose_grad=pose_grad, **only_recalib)(output, batch)
+        total.backward()
+        values.append(total.item())
+        assert output.points.grad.abs().sum() > 0 and output.render_rgb.grad.abs().sum() > 0
+        camera_grad = output.cams_final[-1].grad
+        if pose_grad:
+            assert camera_grad is not None and camera_grad.abs().sum() > 0
+        else:
+            assert camera_grad is None  # the cameras learn from L_pose and the renders only
+    assert values[0] == pytest.approx(values[1], rel=1e-6)  # the same loss, only its camera gradient differs

@@ -23,6 +23,7 @@ SWITCHES = {
     "wo_sem": ({}, {"use_sem": False}),
     "wo_geo": ({}, {"use_pose": False, "use_point": False}),
     "no_local_gaussian_skip": ({"local_gaussian_skip": False}, {}),
+    "camera_flow": ({"camera_flow": True}, {}),
 }
 # parameters a switch leaves without any signal (only the listed loss reads them)
 INACTIVE = {"wo_sem": ("sem_expand.",), "wo_dual_mask": ("decoder.mask_token",)}

@@ -50,6 +50,10 @@ class UniSplatObjective(nn.Module):
         huber_delta: δ of L_pose's Huber loss.
         recalib_mode: ``"cross"`` (all ordered view pairs, including v = u) or ``"same"`` (v = u, eq. 10).
         recalib_depth_tol: relative depth tolerance of the recalibration occlusion test.
+        recalib_pose_grad: let the recalibration terms' gradients reach the predicted cameras C_final (DESIGN).
+            False detaches C_final inside L_recalib (points and renders still learn from it), so the cameras
+            learn from L_pose and the renders only — on the tiny CPU budget the recalibration's camera gradient
+            is ~25× L_pose's at initialisation and keeps the camera heads at the mean pose (tiny.yaml).
         importance_quantile: the quantile of |∇d̃| that maps to 1 in the importance target.
         use_rgb: compute L_rgb (the L1 part, plus LPIPS when ``use_lpips``).
         use_lpips: include LPIPS in L_rgb.
@@ -79,6 +83,7 @@ class UniSplatObjective(nn.Module):
         huber_delta: float = 1.0,
         recalib_mode: RecalibMode = "cross",
         recalib_depth_tol: float = 0.05,
+        recalib_pose_grad: bool = True,
         importance_quantile: float = 0.99,
         use_rgb: bool = True,
         use_lpips: bool = True,
@@ -106,6 +111,7 @@ class UniSplatObjective(nn.Module):
         self.pose_gamma, self.huber_delta = float(pose_gamma), float(huber_delta)
         self.recalib_mode: RecalibMode = recalib_mode
         self.recalib_depth_tol, self.importance_quantile = float(recalib_depth_tol), float(importance_quantile)
+        self.recalib_pose_grad = bool(recalib_pose_grad)
         self.use = {
             "rgb": use_rgb, "sem": use_sem, "pose": use_pose, "point": use_point, "recalib_geo": use_recalib_geo,
             "recalib_sem": use_recalib_sem, "recalib_geom": use_recalib_geom, "imp": use_imp,
@@ -156,7 +162,8 @@ class UniSplatObjective(nn.Module):
     def _recalibration_terms(self, output: ModelOutput, batch: Batch) -> dict[str, Tensor]:
         if not (self.use["recalib_geo"] or self.use["recalib_sem"] or self.use["recalib_geom"]):
             return {}
-        viewmats, Ks = decode_pose(output.cams_final[-1], batch.hw)
+        cams = output.cams_final[-1] if self.recalib_pose_grad else output.cams_final[-1].detach()
+        viewmats, Ks = decode_pose(cams, batch.hw)
         out: dict[str, Tensor] = {}
         if self.use["recalib_geo"] or self.use["recalib_sem"]:
             reproj = reproject(

@@ -34,6 +34,7 @@ from unisplat.models.masking import (
     mask_generator,
     patch_importance,
 )
+from unisplat.models.heads.view_flow import ViewFlowTokens
 from unisplat.registry import ENCODERS
 from unisplat.render import render
 from unisplat.types import Cameras, Gaussians, ModelOutput
@@ -72,6 +73,10 @@ class UniSplat(nn.Module):
         coarse_to_fine: anchor → semantic → appearance Gaussians; False renders G_anchor for everything (Table 5).
         local_gaussian_skip: add to each decoder Gaussian token the mean decoder patch token of its grid cell
             before the anchor head (the tokens are tied to the pixel grid, DESIGN §5.2; speeds up learning).
+        camera_flow: add cross-view flow tokens (where each view's patches are found in view 0,
+            :mod:`~unisplat.models.heads.view_flow`) to the camera tokens of both camera heads; an aid for short runs
+            (the tiny CPU config), off in the paper configuration.
+        camera_flow_temperature: softmax temperature of the flow tokens' patch matching.
         sem_dim: width of the rendered semantic field S (γ).
         teacher_sem_dim: width the 1×1 conv expands S to (the teacher's feature dimension).
         init_depth: depth of every G_geo centre and of the point head's prior at init (the scene scale the
@@ -104,6 +109,8 @@ class UniSplat(nn.Module):
         dec_mask_ratio: float = 0.5,
         coarse_to_fine: bool = True,
         local_gaussian_skip: bool = True,
+        camera_flow: bool = False,
+        camera_flow_temperature: float = 0.02,
         sem_dim: int = 64,
         teacher_sem_dim: int = 512,
         init_depth: float = 2.5,
@@ -141,6 +148,10 @@ class UniSplat(nn.Module):
         channels = [point_features * m for m in (1, 2, 4, 4)][: len(self.decoder.out_layers)]
         self.point_head = DPTPointHead(decoder_width, point_features, channels, prior_depth=init_depth)
         self.sem_expand = nn.Conv2d(sem_dim, teacher_sem_dim, 1)
+        self.camera_flow = camera_flow
+        if camera_flow:
+            dims = (self.encoder.embed_dim, self.decoder.embed_dim)
+            self.view_flow = ViewFlowTokens(self.image_size, dims, temperature=camera_flow_temperature)
 
     def _build_heads(
         self, trunk_depth: int, iterations: int, sem_children: int, app_children: int, sem_dim: int, init_depth: float
@@ -181,13 +192,14 @@ class UniSplat(nn.Module):
         hw = self.image_size
         enc_mask = self.masks(b, v, images.device, mask_seed)
         enc = self.encoder(images, enc_mask)
-        cams_coarse = self.camera_coarse(enc.camera)
+        flow = self.view_flow(images) if self.camera_flow else (0.0, 0.0)
+        cams_coarse = self.camera_coarse(enc.camera + flow[0])
         cam_c = decode_cameras(cams_coarse[-1], hw)
         g_geo, _ = self.gaussian_coarse(enc.gaussian, cam_c.viewmats, cam_c.Ks, hw)
         importance = self.importance_map(g_geo, cam_c)
         dec_mask = self.decoder_mask(importance, enc_mask)
         dec = self.decoder(enc, enc_mask | dec_mask)
-        cams_final = self.camera_final(dec.camera)
+        cams_final = self.camera_final(dec.camera + flow[1])
         cam_f = decode_cameras(cams_final[-1], hw)
         g_anchor, anchor_latent = self.gaussian_anchor(self.local_gaussian_tokens(dec), g_geo)
         renders = self.render_fine(g_anchor, anchor_latent, cam_f)
