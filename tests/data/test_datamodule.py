@@ -125,6 +125,16 @@ def test_context_view_count_varies_per_batch_within_the_range(root):
         MultiViewDataModule(root=str(root), n_context=3, n_context_max=2)
 
 
+def test_context_gap_reaches_the_batches_and_bad_ranges_fail_at_construction(root):
+    dm = MultiViewDataModule(root=str(root), batch_size=2, n_context=2, n_target=1, context_gap=(3, 3),
+                             batches_per_epoch=4, image_size=(8, 12))  # fmt: skip
+    for batch in dm.train_dataloader():
+        ids = batch.view_ids
+        assert (ids[:, 1] - ids[:, 0] == 3).all() and ((ids[:, 2] > ids[:, 0]) & (ids[:, 2] < ids[:, 1])).all()
+    with pytest.raises(ValueError, match="context_gap must be"):
+        MultiViewDataModule(root=str(root), context_gap=(0, 2))
+
+
 def test_bad_shards_fail_clearly_or_are_skipped_and_counted(tmp_path):
     urls = write_set(tmp_path / "train", "train", [plane_sample(f"t_{i}", seed=i) for i in range(4)], 2)
     data = Path(urls[1]).read_bytes()

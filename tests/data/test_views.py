@@ -93,6 +93,33 @@ def test_random_sampler_is_deterministic_and_orders_views():
         RandomViewSampler(3, 1)("short", 2)
 
 
+@pytest.mark.parametrize(("n_context", "n_target", "gap", "views"), [(2, 1, (3, 3), 4), (2, 1, (2, 3), 4),
+                                                                     (3, 2, (2, 5), 8), (4, 1, (1, 9), 6)])  # fmt: skip
+def test_context_gap_bounds_the_context_window_and_keeps_targets_inside(n_context, n_target, gap, views):
+    sampler = RandomViewSampler(n_context, n_target, seed=1, context_gap=gap)
+    lo, hi = max(gap[0], n_context - 1), min(gap[1], views - 1)
+    draws = [sampler(f"s{i}", views, epoch=e) for i in range(60) for e in range(2)]
+    spans = {d.context[-1] - d.context[0] for d in draws}
+    assert spans == set(range(lo, hi + 1))  # every allowed gap occurs, no other
+    for d in draws:
+        assert len(set(d.context)) == n_context and list(d.context) == sorted(d.context)
+        inside = set(range(d.context[0] + 1, d.context[-1])) - set(d.context)
+        if len(inside) >= n_target:
+            assert set(d.target) <= inside  # interpolated targets, as an evaluation index holds them
+        assert not set(d.target) & set(d.context)
+    if lo == hi:
+        assert {d.context[0] for d in draws} == set(range(views - lo))  # every start of the window occurs
+
+
+def test_context_gap_rejects_impossible_windows():
+    with pytest.raises(ValueError, match="context_gap must be"):
+        RandomViewSampler(2, 1, context_gap=(3, 2))
+    with pytest.raises(ValueError, match=r"sample 'short': 3 views cannot hold 2 context views with a gap in \[3, 4\]"):
+        RandomViewSampler(2, 1, context_gap=(3, 4))("short", 3)
+    adjacent = RandomViewSampler(2, 1, context_gap=(1, 1))("k", 4)  # nothing inside the window: targets from the clip
+    assert adjacent.context[1] - adjacent.context[0] == 1 and adjacent.target[0] not in adjacent.context
+
+
 def test_index_sampler_counts_null_entries_and_checks_ids():
     sampler = IndexViewSampler({"b": {"context": [3, 1], "target": [2], "overlap": 0.3}, "a": None, "c": None})
     assert sampler.num_null == 2 and sampler.keys == ["b"]

@@ -260,6 +260,8 @@ class MultiViewDataModule(L.LightningDataModule):
         n_target: target views per clip for the ``random`` sampler.
         n_context_max: train with a varying number of context views: each training batch draws its count
             uniformly from [n_context, n_context_max] (the paper's 2–8 views). None: always ``n_context``.
+        context_gap: (lo, hi): the ``random`` sampler's context views span a window of lo..hi view indices
+            (first to last context id), targets inside it (see ``RandomViewSampler``). None: any views.
         train_sampler: view sampler of the training split, ``random`` or ``index``.
         val_sampler: view sampler of the validation split.
         test_sampler: view sampler of the test split (and predict).
@@ -293,6 +295,7 @@ class MultiViewDataModule(L.LightningDataModule):
         n_context: int = 2,
         n_target: int = 1,
         n_context_max: int | None = None,
+        context_gap: tuple[int, int] | None = None,
         train_sampler: Literal["random", "index"] = "random",
         val_sampler: Literal["random", "index"] = "index",
         test_sampler: Literal["random", "index"] = "index",
@@ -326,6 +329,9 @@ class MultiViewDataModule(L.LightningDataModule):
         if n_context_max is not None and n_context_max < n_context:
             raise ValueError(f"MultiViewDataModule: n_context_max ({n_context_max}) < n_context ({n_context})")
         self.n_context_max = n_context_max
+        self.context_gap = None if context_gap is None else tuple(context_gap)
+        if self.context_gap is not None:
+            RandomViewSampler(n_context, n_target, seed, self.context_gap)  # validates the range now, not mid-epoch
         self.resampled, self.batches_per_epoch = resampled, batches_per_epoch
         self.shuffle_buffer, self.shardshuffle, self.seed = shuffle_buffer, shardshuffle, seed
         self.skip_bad, self.synthetic = skip_bad, synthetic
@@ -364,7 +370,7 @@ class MultiViewDataModule(L.LightningDataModule):
 
     def _sampler(self, split: str) -> RandomViewSampler | IndexViewSampler:
         if self.samplers_kind[split] == "random":
-            return RandomViewSampler(self.n_context, self.n_target, self.seed)
+            return RandomViewSampler(self.n_context, self.n_target, self.seed, self.context_gap)
         path = self.index_files.get(split) or self._split_dir(split)
         if path is None:
             raise FileNotFoundError(f"MultiViewDataModule: {split}_sampler='index' needs {split}_index or root")

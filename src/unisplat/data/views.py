@@ -59,12 +59,24 @@ class RandomViewSampler:
     Context ids are sorted ascending, so the first context view (the model's reference frame) is the
     earliest of them in the clip. Targets (sorted) come from the views not used as context when enough
     remain, otherwise from all views. Draws depend only on (seed, epoch, key).
+
+    With ``context_gap = (lo, hi)`` the context views span a window instead (pixelSplat / NoPoSplat's bounded
+    sampling): the gap between the first and last context id is drawn uniformly from [lo, hi] (capped at the
+    clip's last index), the window's start uniformly, the other context views inside it, and the targets
+    from the window's remaining views when enough are left (interpolation, as the evaluation index holds
+    them), else from the clip's. This matches training pairs to an evaluation protocol whose context views
+    are the ends of the clip, e.g. the synthetic sets' ``[0, V-1]``.
     """
 
-    def __init__(self, n_context: int = 2, n_target: int = 1, seed: int = 0) -> None:
+    def __init__(
+        self, n_context: int = 2, n_target: int = 1, seed: int = 0, context_gap: tuple[int, int] | None = None
+    ) -> None:
         if n_context < 1 or n_target < 0:
             raise ValueError(f"RandomViewSampler: need n_context >= 1 and n_target >= 0, got {n_context}, {n_target}")
+        if context_gap is not None and (len(context_gap) != 2 or not 1 <= context_gap[0] <= context_gap[1]):
+            raise ValueError(f"RandomViewSampler: context_gap must be (lo, hi) with 1 <= lo <= hi, got {context_gap!r}")
         self.n_context, self.n_target, self.seed = n_context, n_target, seed
+        self.context_gap = None if context_gap is None else (int(context_gap[0]), int(context_gap[1]))
 
     def __call__(self, key: str, num_views: int, epoch: int = 0, n_context: int | None = None) -> ViewSelection:
         """Draw the clip's views; ``n_context`` overrides the sampler's count (variable views per batch)."""
@@ -74,11 +86,36 @@ class RandomViewSampler:
                 f"sample {key!r} has {num_views} views, fewer than n_context={n_context} / n_target={self.n_target}"
             )
         rng = clip_rng(self.seed, epoch, key)
-        context = np.sort(rng.choice(num_views, n_context, replace=False))
-        rest = np.setdiff1d(np.arange(num_views), context)
+        if self.context_gap is None:
+            context = np.sort(rng.choice(num_views, n_context, replace=False))
+            window = np.arange(num_views)
+        else:
+            context, window = self._windowed_context(key, num_views, n_context, rng)
+        rest = np.setdiff1d(window, context)
+        if len(rest) < self.n_target:
+            rest = np.setdiff1d(np.arange(num_views), context)
         pool = rest if len(rest) >= self.n_target else np.arange(num_views)
         target = np.sort(rng.choice(pool, self.n_target, replace=False))
         return ViewSelection(tuple(int(i) for i in context), tuple(int(i) for i in target))
+
+    def _windowed_context(
+        self, key: str, num_views: int, n_context: int, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Context ids (sorted) whose first and last are ``gap`` apart, and the window's ids."""
+        lo, hi = max(self.context_gap[0], n_context - 1), min(self.context_gap[1], num_views - 1)
+        if n_context == 1:
+            lo = hi = 0
+        elif lo > hi:
+            raise ValueError(
+                f"sample {key!r}: {num_views} views cannot hold {n_context} context views with a gap in "
+                f"{list(self.context_gap)} (the gap must be >= n_context - 1 and <= views - 1)"
+            )
+        gap = int(rng.integers(lo, hi + 1))
+        start = int(rng.integers(0, num_views - gap))
+        inner = np.arange(start + 1, start + gap)
+        middle = rng.choice(inner, n_context - 2, replace=False) if n_context > 2 else np.zeros(0, dtype=np.int64)
+        ends = [start] if n_context == 1 else [start, start + gap]
+        return np.sort(np.concatenate([np.asarray(ends), middle]).astype(np.int64)), np.arange(start, start + gap + 1)
 
 
 class IndexViewSampler:
