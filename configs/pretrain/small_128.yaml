@@ -1,9 +1,9 @@
 # UniSplat on one GPU (issue 5 item 1): ViT-S/16 encoder at 128², 2 context views, N_g = 64 (8×8: one
 # Gaussian token per 16-px patch cell, DESIGN §5.2), K_s = K_a = 10 as the paper (2·64 → 1,280 → 12,800
 # Gaussians per scene), ρ_e = ρ_d = 0.5, λ_LPIPS = 0 (no VGG weights needed), bf16-mixed.
-# Sized for a single 24–80 GB GPU: ~35 M parameters; tools/bench/bench_train_step.py measures step time and
-# peak memory (CPU here; GPU when one is lent). The 128² synthetic set is generated under data/synth128 on
-# first use.
+# Sized for one GPU: 50 M parameters, 4.3 GB peak memory per step at batch 8 (fp32, measured on the CPU with
+# tools/bench/bench_train_step.py, which also gives step time and FLOPs; GPU figures when one is lent).
+# The 128² synthetic set is generated under data/synth128 on first use.
 #   unisplat fit --config configs/pretrain/small_128.yaml
 # The recalibration depth term is on (λ_recalib_geom = 0.1): without it the rendered depth drifted off the
 # scene in tiny-config runs and the occlusion test of L_recalib then accepted almost no pixel.

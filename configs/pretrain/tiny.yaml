@@ -3,19 +3,20 @@
 # N_g = 64 (8×8), K_s = K_a = 4, batch 4, λ_LPIPS = 0. About 0.75 s per step on 2 idle cores; 300 steps
 # (capped at 5.5 minutes). The synthetic set is generated under data/synth on first use.
 #   unisplat fit --config configs/pretrain/tiny.yaml
-# Settings that make this budget learn (measured with tools/bench/learning_report.py; the paper config keeps
-# the DESIGN defaults):
+# Settings that make this budget learn (the paper config keeps the DESIGN defaults). "val" below = 8 validation
+# scenes after 300 steps, each setting added in turn; 10-minute numbers: tools/bench/learning_report.py (29 scenes):
 # - use_recalib_geom / lambda_recalib_geom 0.1: without a term tying G_app's rendered depth to the point
 #   head, the rendered depth drifts off the scene (median 0.9 → 3.4× the true depth in 300 steps), the
 #   occlusion test of L_recalib then accepts no pixel (valid fraction 0.05 → 0) and L_recalib does nothing.
 #   With it the rendered depth stays at 0.95–1.06× and the valid fraction at 0.3–0.6.
 # - camera_flow: the camera heads alone never learn the relative pose here (their C_final rotation error
 #   equals the identity pose's to 0.01° after 600 pose-only steps; an early-fusion CNN does no better in
-#   1,400), so cross-view flow tokens hand them the patch matching (val rotation 32.2° → 29.1° at 300 steps).
+#   1,400), so cross-view flow tokens hand them the patch matching (val rotation 32.2° → 29.1°).
 # - recalib_pose_grad false: the recalibration's camera gradient is ~25× L_pose's at initialisation and
-#   holds the cameras near the mean pose; with it detached the val rotation error is 25.2° at 300 steps.
+#   holds the cameras near the mean pose; with it detached the val rotation error is 25.2°.
+# - lambda_pose 50 (paper 10): val 25.2° → 23.6°; a 10-minute run reaches 23.2° (identity pose: 29.9°).
 # - enc/dec mask ratio 0.25 (paper 0.5/0.5): the decoder then sees 56% of the patches instead of 25%;
-#   val context PSNR at 300 steps 13.7 → 14.6 dB (the masking and its geometry-aware decoder mask stay on).
+#   val context PSNR 13.7 → 14.6 dB (the masking and its geometry-aware decoder mask stay on).
 seed_everything: 0
 trainer:
   accelerator: cpu
@@ -77,6 +78,7 @@ model:
       class_path: unisplat.losses.UniSplatObjective
       init_args:
         lambda_lpips: 0.0
+        lambda_pose: 50.0
         use_recalib_geom: true
         lambda_recalib_geom: 0.1
         recalib_pose_grad: false
