@@ -37,6 +37,7 @@ import importlib
 import json
 import math
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -56,7 +57,7 @@ DEFAULT_CONFIG = ROOT / "configs" / "pretrain" / "tiny.yaml"
 CURVE_KEYS = (
     "train/loss/total", "train/loss/l1", "train/loss/sem", "train/loss/pose", "train/loss/point",
     "train/loss/recalib_geo", "train/loss/recalib_sem", "train/loss/recalib_geom", "train/loss/imp",
-    "train/psnr", "train/recalib/valid_fraction", "val/psnr", "val/loss/total",
+    "train/psnr", "train/recalib/valid_fraction", "val/psnr", "val/loss/total", "time/elapsed_min",
 )  # fmt: skip
 # "clearly beats": PSNR ≥ +1 dB; AbsRel and rotation error ≤ 0.8× the baseline; accuracy ≥ +5 points
 CLEAR_MARGIN = {"psnr": ("add", 1.0), "rel": ("mul", 0.8), "rot": ("mul", 0.8), "acc": ("add", 0.05)}
@@ -89,7 +90,8 @@ def _finite(value: Any) -> Any:
 
 # ---- training ------------------------------------------------------------------------------------------------
 class WallClockSchedule(L.Callback):
-    """Warm-up (in steps) then cosine to ``min_lr_ratio`` over the wall-clock budget instead of ``total_steps``."""
+    """Warm-up (in steps) then cosine to ``min_lr_ratio`` over the wall-clock budget instead of ``total_steps``;
+    logs the elapsed training time as ``time/elapsed_min`` (steps per minute show the CPU contention)."""
 
     def __init__(self, seconds: float) -> None:
         self.seconds = float(seconds)
@@ -109,6 +111,9 @@ class WallClockSchedule(L.Callback):
         for config in trainer.lr_scheduler_configs:
             config.scheduler.lr_lambdas = [self.factor] * len(config.scheduler.lr_lambdas)
 
+    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, *args: Any) -> None:
+        pl_module.log("time/elapsed_min", (time.monotonic() - self.start) / 60.0, on_step=True, on_epoch=False)
+
 
 def train(config: Path, seconds: float, out: Path, overrides: list[str]) -> dict[str, Any]:
     """``unisplat fit`` of ``config`` for ``seconds`` of wall time; returns checkpoint, metrics.csv and timing."""
@@ -125,10 +130,14 @@ def train(config: Path, seconds: float, out: Path, overrides: list[str]) -> dict
         "--trainer.logger.init_args.name=train", "--trainer.enable_progress_bar=false",
         *[f"--{o}" for o in overrides],
     ]  # fmt: skip
-    cli = LightningCLI(
-        model_class=None, datamodule_class=None, subclass_mode_model=True, subclass_mode_data=True, args=args,
-        run=False, auto_configure_optimizers=False, save_config_kwargs={"overwrite": True},
-    )  # fmt: skip
+    argv, sys.argv = sys.argv, sys.argv[:1]  # the CLI parses `args`; this script's own argv is not for it
+    try:
+        cli = LightningCLI(
+            model_class=None, datamodule_class=None, subclass_mode_model=True, subclass_mode_data=True, args=args,
+            run=False, auto_configure_optimizers=False, save_config_kwargs={"overwrite": True},
+        )  # fmt: skip
+    finally:
+        sys.argv = argv
     cli.trainer.callbacks.append(WallClockSchedule(seconds))
     load_before, start = os.getloadavg(), time.perf_counter()
     cli.trainer.fit(cli.model, datamodule=cli.datamodule)
@@ -310,6 +319,19 @@ def curve_summary(curves: dict[str, list[list[float]]], window: int = 5) -> dict
     return out
 
 
+def steps_per_minute(curves: dict[str, list[list[float]]]) -> list[int]:
+    """Training steps completed in each minute of the run (from ``time/elapsed_min``): the CPU's contention."""
+    points = curves.get("time/elapsed_min", [])
+    if not points:
+        return []
+    counts = [0] * (int(max(t for _, t in points)) + 1)
+    previous = 0.0
+    for step, t in points:
+        counts[int(t)] += int(step - previous)
+        previous = step
+    return counts
+
+
 # ---- report --------------------------------------------------------------------------------------------------
 def _fmt(value: Any, digits: int = 3) -> str:
     return "–" if value is None else f"{value:.{digits}g}" if abs(value) < 1 else f"{value:.2f}"
@@ -324,6 +346,8 @@ def report_markdown(report: dict[str, Any]) -> str:
             f"{t['steps']} steps in {t['wall_s'] / 60:.1f} min ({t['s_per_step']:.2f} s/step, {t['threads']} threads; "
             f"load average {t['loadavg_before'][0]:.2f} → {t['loadavg_after'][0]:.2f} on {os.cpu_count()} cores)",
         ]
+    if report.get("steps_per_minute"):
+        lines.append(f"- training steps per minute of the run: {report['steps_per_minute']}")
     lines += [
         f"- checkpoint `{report['checkpoint']}`; {report['model']['num_scenes']} scenes of the `{report['split']}` "
         f"split, context views from its evaluation_index.json",
@@ -386,6 +410,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "schema": "unisplat-learning-report-v1", "checkpoint": str(checkpoint), "split": args.split,
         "training": training, "constants": constants, "model": model, "baseline": base,
         "comparison": comparison_rows(model, base), "curves": curve_summary(curves),
+        "steps_per_minute": steps_per_minute(curves),
     })  # fmt: skip
     write_atomic(args.out / "curves.json", json.dumps(curves) + "\n")
     write_atomic(args.out / "curves.svg", curves_svg(curves) if curves else "<svg xmlns='http://www.w3.org/2000/svg'/>\n")
