@@ -11,18 +11,13 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
 import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Sequence
 
-
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+from unisplat.files import write_text_atomic
 
 
 def last_logged_metrics(run_dir: Path) -> dict[str, float]:
@@ -73,7 +68,7 @@ def run_one(name: str, base: list[str], override: Path, out: Path, extra: list[s
         results = eval_dir / "results.json"
         record["results"] = json.loads(results.read_text()) if results.is_file() else None
     if rc == 0:
-        _atomic_write(done, json.dumps(record, indent=2))
+        write_text_atomic(done, json.dumps(record, indent=2))
     return record
 
 
@@ -117,8 +112,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         records.append(run_one(name, args.base, Path(ov), out, extra, args.eval_config))
         print(f"[grid] {name}: returncode {records[-1]['returncode']} in {records[-1]['fit_seconds']} s", flush=True)
     table = summary_table(records, args.metrics)
-    _atomic_write(out / "grid.json", json.dumps(records, indent=2))
-    _atomic_write(out / "grid.md", table + "\n")
+    write_text_atomic(out / "grid.json", json.dumps(records, indent=2))
+    write_text_atomic(out / "grid.md", table + "\n")
     print(table)
     if any(r["returncode"] != 0 for r in records):
         raise SystemExit(1)

@@ -21,11 +21,11 @@ import ctypes
 import math
 import os
 import re
-import tempfile
 import time
 
 import torch
 
+from unisplat.files import write_text_atomic
 from unisplat.render import rasterize
 from unisplat.render.projection import project_gaussians
 from unisplat.render.rasterize import composited_channels
@@ -234,9 +234,7 @@ def main() -> None:
     table = format_table(rows, name, torch.get_num_threads())
     print(table)
     if args.out:
-        with tempfile.NamedTemporaryFile("w", dir=os.path.dirname(os.path.abspath(args.out)), delete=False) as f:
-            f.write(table + "\n")
-        os.replace(f.name, args.out)
+        write_text_atomic(args.out, table + "\n")
 
 
 if __name__ == "__main__":

@@ -37,6 +37,8 @@ import torch
 from torch.utils import flop_counter
 from torch.utils.flop_counter import FlopCounterMode
 
+from unisplat.files import write_text_atomic
+
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_CONFIGS = (ROOT / "configs" / "pretrain" / "tiny.yaml", ROOT / "configs" / "pretrain" / "small_128.yaml")
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
@@ -242,10 +244,7 @@ def main(argv: list[str] | None = None) -> str:
     table = format_table(rows, name, torch.get_num_threads(), mm, args.mm_size)
     print(table)
     if args.out is not None:
-        fd, tmp = tempfile.mkstemp(dir=args.out.parent, prefix=f".{args.out.name}.")
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(table)
-        os.replace(tmp, args.out)
+        write_text_atomic(args.out, table)
     return table
 
 

@@ -38,7 +38,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -49,6 +48,7 @@ import torch
 
 from unisplat.data.datamodule import MultiViewDataModule
 from unisplat.data.shards import index_urls, iter_shard, read_index
+from unisplat.files import write_text_atomic
 from unisplat.metrics import DepthMetric, SegmentationMetric, psnr, relative_pose_errors
 from unisplat.tasks.eval_protocol import EvalProtocolTask
 
@@ -64,19 +64,6 @@ CLEAR_MARGIN = {"psnr": ("add", 1.0), "rel": ("mul", 0.8), "rot": ("mul", 0.8), 
 
 
 # ---- files ----------------------------------------------------------------------------------------------------
-def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _finite(value: Any) -> Any:
     """JSON-safe floats (NaN / inf → None), recursively."""
     if isinstance(value, dict):
@@ -412,11 +399,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "comparison": comparison_rows(model, base), "curves": curve_summary(curves),
         "steps_per_minute": steps_per_minute(curves),
     })  # fmt: skip
-    write_atomic(args.out / "curves.json", json.dumps(curves) + "\n")
-    write_atomic(args.out / "curves.svg", curves_svg(curves) if curves else "<svg xmlns='http://www.w3.org/2000/svg'/>\n")
-    write_atomic(args.out / "learning_report.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
+    write_text_atomic(args.out / "curves.json", json.dumps(curves) + "\n")
+    write_text_atomic(args.out / "curves.svg", curves_svg(curves) if curves else "<svg xmlns='http://www.w3.org/2000/svg'/>\n")
+    write_text_atomic(args.out / "learning_report.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
     markdown = report_markdown(report)
-    write_atomic(args.out / "learning_report.md", markdown)
+    write_text_atomic(args.out / "learning_report.md", markdown)
     print(markdown, flush=True)
     print(f"report: {args.out / 'learning_report.md'}\n        {args.out / 'learning_report.json'}", flush=True)
     return report

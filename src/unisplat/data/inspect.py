@@ -21,6 +21,7 @@ import numpy as np
 
 from unisplat.data.schema import CLASSES, SampleError
 from unisplat.data.shards import INDEX_FILE, SkipCounter, expand_urls, index_urls, iter_samples, read_index
+from unisplat.files import write_text_atomic
 
 
 class _ErrorLog(SkipCounter):
@@ -216,13 +217,6 @@ def format_report(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _write_json(path: str, report: dict[str, Any]) -> None:
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(report, f, indent=1)
-    os.replace(tmp, path)
-
-
 def main(argv: Sequence[str] | None = None) -> None:
     """Entry point of ``unisplat data inspect``; exits 1 on an invalid sample or an index mismatch."""
     parser = argparse.ArgumentParser(prog="unisplat data inspect", description=__doc__.split("\n")[0])
@@ -239,7 +233,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         raise SystemExit(1) from err
     print(format_report(report))
     if args.json:
-        _write_json(args.json, report)
+        write_text_atomic(args.json, json.dumps(report, indent=1))
     if report["index_problems"]:
         raise SystemExit(1)
 

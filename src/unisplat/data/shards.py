@@ -24,6 +24,8 @@ from typing import Any
 from webdataset.gopen import gopen
 from webdataset.shardlists import expand_urls as _wds_expand_urls
 
+from unisplat.files import write_text_atomic
+
 from .schema import CLASSES, SCHEMA_VERSION, SampleError, decode, encode, validate_sample
 
 log = logging.getLogger(__name__)
@@ -39,12 +41,7 @@ def shard_name(split: str, index: int) -> str:
 
 
 def _write_json_atomic(path: Path, obj: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(obj, indent=1, sort_keys=True))
 
 
 def _tar_add(tar: tarfile.TarFile, name: str, data: bytes) -> None:

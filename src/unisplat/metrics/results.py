@@ -10,13 +10,14 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+
+from unisplat.files import write_text_atomic
 
 MISSING = "–"
 UNAVAILABLE = "unavailable"
@@ -57,25 +58,14 @@ def to_jsonable(value: Any) -> Any:
     raise TypeError(f"to_jsonable: cannot write a value of type {type(value).__name__!r} to results.json")
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_results(out_dir: str | os.PathLike, results: Mapping[str, Any], markdown: str) -> tuple[Path, Path]:
     """Write ``results.json`` and ``results.md`` into ``out_dir`` (created), each atomically; returns both paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     text = json.dumps(to_jsonable(results), indent=2, allow_nan=False) + "\n"
     json_path, md_path = out / "results.json", out / "results.md"
-    _write_atomic(json_path, text)
-    _write_atomic(md_path, markdown if markdown.endswith("\n") else markdown + "\n")
+    write_text_atomic(json_path, text)
+    write_text_atomic(md_path, markdown if markdown.endswith("\n") else markdown + "\n")
     return json_path, md_path
 
 
