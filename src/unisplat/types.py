@@ -116,7 +116,10 @@ class Batch(_TensorContainer):
     """A collated batch of scene clips. Views are ordered context first (``n_context`` of them), then target.
 
     ``cameras`` are ground truth re-expressed relative to the first context view; they are for
-    evaluation and tests only — the model never reads them.
+    evaluation and tests only — the model never reads them. ``boxes`` and ``occupancy`` stay in the
+    dataset's (gravity-aligned) world frame; ``world_from_model`` maps model-frame points (the first
+    context camera's frame) into it: x_world = world_from_model · x_model
+    (``geometry.boxes.boxes_to_model`` / ``boxes_to_world`` carry boxes across).
     """
 
     images: Float[Tensor, "b v 3 h w"]
@@ -129,9 +132,10 @@ class Batch(_TensorContainer):
     teacher: Teacher | None = None
     valid: Bool[Tensor, "b"] | None = None  # False for DDP padding repeats (metrics skip them)
     overlap: list[Any] | None = None  # per sample, from evaluation_index.json (float or tag)
-    boxes: list[Float[Tensor, "m 10"]] | None = None  # 9-DoF boxes (centre, size, euler ZXY) + class id
-    occupancy: list[Int[Tensor, "k 4"]] | None = None  # occupied voxels (i, j, k, label)
+    boxes: list[Float[Tensor, "m 10"]] | None = None  # 9-DoF boxes (centre, size, euler ZXY) + class id, world
+    occupancy: list[Int[Tensor, "k 4"]] | None = None  # occupied voxels (i, j, k, label) of the world grid
     refer: list[list[dict]] | None = None  # grounding prompts per sample
+    world_from_model: Float[Tensor, "b 4 4"] | None = None  # first context camera-to-world, dataset frame
 
     @property
     def hw(self) -> tuple[int, int]:

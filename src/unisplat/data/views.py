@@ -6,7 +6,9 @@ step; the window may have sub-pixel corners, so the principal point lands exactl
 Images are resampled bicubically (PIL, antialiased when shrinking); depth, labels and teacher points /
 confidence by nearest sampling (each output pixel takes the source pixel under its centre); teacher
 semantics by exact area averaging. Ground-truth cameras are re-expressed relative to the first context
-view, teacher poses and points relative to the teacher's own first context camera.
+view, teacher poses and points relative to the teacher's own first context camera. Boxes and occupancy
+stay in the dataset's world frame; ``world_from_model`` (the first context view's camera-to-world pose)
+relates the two frames.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from PIL import Image
 from torch import Tensor
 
 from unisplat.geometry.camera import (
+    closed_form_inverse_se3,
     crop_intrinsics,
     decode_pose,
     encode_pose,
@@ -235,11 +238,13 @@ def prepare_clip(sample: dict, selection: ViewSelection, image_size: tuple[int, 
     out_hw = tuple(image_size) if image_size is not None else hw
     boxes = [centred_crop_box(sample["K"][i], hw, out_hw) for i in ids]
     K = torch.from_numpy(sample["K"][ids]).double()
+    w2c = torch.from_numpy(sample["cams"][ids]).double()
     images = np.stack([resize_image(sample["rgb"][i], boxes[j], out_hw) for j, i in enumerate(ids)])
     clip: dict[str, Any] = {
         "key": sample["__key__"],
         "images": torch.from_numpy(images),  # uint8 [v, h, w, 3] until collation
-        "viewmats": relative_viewmats(torch.from_numpy(sample["cams"][ids]).double(), 0).float(),
+        "viewmats": relative_viewmats(w2c, 0).float(),
+        "world_from_model": closed_form_inverse_se3(w2c[0]).float(),
         "Ks": torch.stack([window_intrinsics(K[j], boxes[j], out_hw) for j in range(len(ids))]).float(),
         "view_ids": torch.tensor(ids, dtype=torch.long),
         "n_context": len(selection.context),
@@ -294,6 +299,7 @@ def collate_clips(clips: list[dict]) -> Batch:
         cameras=cameras,
         n_context=clips[0]["n_context"],
         view_ids=torch.stack([c["view_ids"] for c in clips]),
+        world_from_model=torch.stack([c["world_from_model"] for c in clips]),
         keys=[c["key"] for c in clips],
         teacher=teacher,
         valid=torch.tensor([c["valid"] for c in clips], dtype=torch.bool),
