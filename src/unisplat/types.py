@@ -41,6 +41,10 @@ class _TensorContainer:
     def cpu(self):
         return _map_tensors(self, lambda t: t.cpu())
 
+    def detached_copy(self):
+        """Detached clones of every tensor (made in the current grad mode, sharing nothing with the original)."""
+        return _map_tensors(self, lambda t: t.detach().clone())
+
 
 @dataclass
 class Cameras(_TensorContainer):
@@ -177,10 +181,18 @@ class Batch(_TensorContainer):
 
 @dataclass
 class ModelOutput(_TensorContainer):
-    """Everything one UniSplat forward pass produces (DESIGN §5); renders are at the context views."""
+    """Everything one UniSplat forward pass produces (DESIGN §5); renders are at the context views.
 
-    cams_coarse: list[Float[Tensor, "b v 9"]]  # every refinement iteration, last = final estimate
-    cams_final: list[Float[Tensor, "b v 9"]]
+    ``pose_enc_coarse`` / ``pose_enc_final`` are the 9-d pose encodings of every refinement iteration of the
+    two camera heads (what L_pose supervises); ``cameras_coarse`` / ``cameras_final`` are their last
+    iterations decoded once, in fp32, at the input size (C_coarse and C_final of the paper) — every reader
+    (objective, evaluation, pose sources, callbacks) takes the cameras from here.
+    """
+
+    pose_enc_coarse: list[Float[Tensor, "b v 9"]]  # every refinement iteration, last = final estimate
+    pose_enc_final: list[Float[Tensor, "b v 9"]]
+    cameras_coarse: Cameras  # C_coarse: pose_enc_coarse[-1] decoded
+    cameras_final: Cameras  # C_final: pose_enc_final[-1] decoded
     g_geo: Gaussians
     importance: Float[Tensor, "b v 1 h w"] | None
     enc_mask: Bool[Tensor, "b v p"]  # True = masked
@@ -197,7 +209,6 @@ class ModelOutput(_TensorContainer):
     tokens: Float[Tensor, "b v n c"]
     cls: Float[Tensor, "b c"]
     render_alpha: Float[Tensor, "b v 1 h w"] | None = None
-    extras: dict[str, Any] = field(default_factory=dict)
 
 
 __all__ = ["Cameras", "Gaussians", "RenderOutput", "Teacher", "Batch", "ModelOutput"]

@@ -9,6 +9,7 @@ from torch.utils.data import DataLoader, TensorDataset
 
 from unisplat.callbacks import RerunTrainingView
 from unisplat.geometry.camera import decode_pose, encode_pose
+from unisplat.models.unisplat import decode_cameras
 from unisplat.types import Batch, Cameras, Gaussians, ModelOutput
 from unisplat.viz import archetypes, read_recording
 
@@ -37,8 +38,10 @@ def fabricated_step(seed: int = 0) -> tuple[ModelOutput, Batch]:
     coarse = enc.clone()
     coarse[..., 0] += 0.1
     output = ModelOutput(
-        cams_coarse=[coarse + 0.05, coarse],
-        cams_final=[enc + 0.01, enc],
+        pose_enc_coarse=[coarse + 0.05, coarse],
+        pose_enc_final=[enc + 0.01, enc],
+        cameras_coarse=decode_cameras(coarse, (H, W)),
+        cameras_final=decode_cameras(enc, (H, W)),
         g_geo=fabricated_gaussians(20, g),
         importance=torch.rand(B, V, 1, H, W, generator=g),
         enc_mask=torch.rand(B, V, P, generator=g) > 0.5,
@@ -156,8 +159,8 @@ def test_final_frusta_follow_decoded_pose(tmp_path):
     fit(ViewedTask(), RerunTrainingView(every_n_steps=10), tmp_path, steps=1)
     rec = read_recording(tmp_path / "training_view.rrd")
     output, _ = fabricated_step(0)
-    _, Ks = decode_pose(output.cams_final[-1][0], (H, W))
-    for name, enc in (("final", output.cams_final[-1][0]), ("coarse", output.cams_coarse[-1][0])):
+    _, Ks = decode_pose(output.pose_enc_final[-1][0], (H, W))
+    for name, enc in (("final", output.pose_enc_final[-1][0]), ("coarse", output.pose_enc_coarse[-1][0])):
         viewmats, _ = decode_pose(enc, (H, W))
         translation = np.asarray(rec[f"world/cams/{name}/1"]["Transform3D:translation"][0][0])
         np.testing.assert_allclose(translation, viewmats[1, :3, 3].numpy(), atol=1e-5)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -44,9 +46,29 @@ def test_point_loss_equals_hand_computation():
     teacher_conf = torch.tensor([1.0, 3.0, 0.0]).reshape(1, 1, 1, 3)
     points = torch.tensor([[1.0, 0.0, 0.0], [1.0, 2.0, 3.0], [9.0, 9.0, 9.0]]).reshape(1, 1, 1, 3, 3)
     conf = torch.tensor([1.0, 2.0, 7.0]).reshape(1, 1, 1, 3)
-    # Ũ = conf / mean over valid = [0.5, 1.5]; ‖P̃ − P‖₁ = [1, 3]; |Ũ − U| = [0.5, 0.5].
-    expected = (0.5 * 1 + 1.5 * 3) / 2 + (0.5 + 0.5) / 2
+    # Ũ = conf / mean over valid = [0.5, 1.5] weighs ‖P̃ − P‖₁ = [1, 3]; U regresses the raw C̃ = [1, 3] in
+    # log space: |log 1 − log 1| = 0, |log 2 − log 3|.
+    expected = (0.5 * 1 + 1.5 * 3) / 2 + (0.0 + math.log(3.0 / 2.0)) / 2
     assert point_loss(points, conf, teacher_points, teacher_conf).item() == pytest.approx(expected, rel=1e-6)
+
+
+def test_point_loss_reaches_its_minimum_under_adam():
+    """Free per-pixel P and U = 1 + eˣ against a teacher confidence spanning [1, 50]: L_point → 0 (DESIGN §5.8)."""
+    torch.manual_seed(0)
+    teacher_points = torch.randn(1, 2, 5, 5, 3)
+    teacher_conf = torch.linspace(1.0, 50.0, 50).reshape(1, 2, 5, 5)
+    points = torch.zeros(1, 2, 5, 5, 3, requires_grad=True)
+    x = torch.zeros(1, 2, 5, 5, requires_grad=True)
+    optimizer = torch.optim.Adam([points, x], lr=0.2)
+    schedule = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=0.993)
+    for _ in range(1500):
+        optimizer.zero_grad()
+        loss = point_loss(points, 1.0 + torch.exp(x), teacher_points, teacher_conf)
+        loss.backward()
+        optimizer.step()
+        schedule.step()
+    final = point_loss(points, 1.0 + torch.exp(x), teacher_points, teacher_conf).item()
+    assert final < 1e-4, final
 
 
 def test_confidence_is_normalised_per_view():

@@ -12,6 +12,7 @@ from unisplat.data.synthetic.generate import generate_scene
 from unisplat.geometry.camera import relative_viewmats
 from unisplat.losses.objective import UniSplatObjective
 from unisplat.registry import LOSSES
+from unisplat.models.unisplat import decode_cameras
 from unisplat.types import Batch, Cameras, Gaussians, ModelOutput, Teacher
 
 from .conftest import FixedTextEncoder
@@ -56,9 +57,13 @@ def model_output(batch: Batch, seed: int = 0) -> ModelOutput:
 
     depth = torch.linalg.vector_norm(t.points, dim=-1)[:, :, None]  # positive, roughly the depth
     dummy = Gaussians(torch.zeros(1, 1, 3), torch.ones(1, 1, 4), torch.ones(1, 1, 3), torch.full((1, 1), 0.5))
+    pose_coarse = [noisy(t.pose_enc, 0.3), noisy(t.pose_enc, 0.1)]
+    pose_final = [noisy(t.pose_enc, 0.05), noisy(t.pose_enc, 0.02)]
     return ModelOutput(
-        cams_coarse=[noisy(t.pose_enc, 0.3), noisy(t.pose_enc, 0.1)],
-        cams_final=[noisy(t.pose_enc, 0.05), noisy(t.pose_enc, 0.02)],
+        pose_enc_coarse=pose_coarse,
+        pose_enc_final=pose_final,
+        cameras_coarse=decode_cameras(pose_coarse[-1], batch.hw),
+        cameras_final=decode_cameras(pose_final[-1], batch.hw),
         g_geo=dummy,
         importance=torch.rand(1, 2, 1, H, W, generator=g).requires_grad_(True),
         enc_mask=torch.zeros(1, 2, 4, dtype=torch.bool),
@@ -124,7 +129,7 @@ def test_gradients_reach_every_prediction(objective):
     total.backward()
     for name in ("render_rgb", "render_sem", "sem_expanded", "points", "points_conf", "importance"):
         assert getattr(output, name).grad.abs().sum() > 0, name
-    for cams in (output.cams_coarse, output.cams_final):
+    for cams in (output.pose_enc_coarse, output.pose_enc_final):
         assert all(c.grad.abs().sum() > 0 for c in cams)  # every iteration of both camera heads
     assert output.render_depth.grad is None  # only the occlusion test reads it (detached)
 
@@ -173,7 +178,7 @@ def test_recalibration_can_leave_the_cameras_to_the_pose_loss():
         total.backward()
         values.append(total.item())
         assert output.points.grad.abs().sum() > 0 and output.render_rgb.grad.abs().sum() > 0
-        camera_grad = output.cams_final[-1].grad
+        camera_grad = output.pose_enc_final[-1].grad
         if pose_grad:
             assert camera_grad is not None and camera_grad.abs().sum() > 0
         else:

@@ -38,8 +38,8 @@ def test_forward_fills_every_output_field_with_finite_values():
     out = model(batch.images, mask_seed=0)
     b, v, h, w = 2, 3, 32, 32
     n_geo = v * 16
-    assert len(out.cams_coarse) == len(out.cams_final) == 2
-    assert all(c.shape == (b, v, 9) for c in out.cams_coarse + out.cams_final)
+    assert len(out.pose_enc_coarse) == len(out.pose_enc_final) == 2
+    assert all(c.shape == (b, v, 9) for c in out.pose_enc_coarse + out.pose_enc_final)
     assert out.g_geo.means.shape == (b, n_geo, 3) and out.g_geo.features["importance"].shape == (b, n_geo, 1)
     assert out.g_anchor.means.shape == (b, n_geo, 3)
     assert out.g_sem.means.shape == (b, n_geo * 2, 3) and out.g_app.means.shape == (b, n_geo * 4, 3)
@@ -52,8 +52,31 @@ def test_forward_fills_every_output_field_with_finite_values():
     assert out.tokens.shape == (b, v, 1 + 2 + 16 + 8, 96) and out.cls.shape == (b, 96)
     for name in ("render_rgb", "render_depth", "render_sem", "sem_expanded", "points", "importance", "tokens", "cls"):
         assert torch.isfinite(getattr(out, name)).all(), name
-    cams = out.extras["cameras_final"]
+    cams = out.cameras_final
     assert cams.hw == (h, w) and torch.isfinite(cams.viewmats).all()
+
+
+@pytest.mark.parametrize("coarse_to_fine", [True, False])
+def test_cameras_are_decoded_once_and_render_views_reproduces_the_context_renders(coarse_to_fine):
+    from unisplat.models.unisplat import decode_cameras
+
+    model, batch = tiny_model(coarse_to_fine=coarse_to_fine).eval(), tiny_batch(b=1, v=2)
+    with torch.no_grad():
+        out = model(batch.images)
+        for cams, enc in ((out.cameras_coarse, out.pose_enc_coarse), (out.cameras_final, out.pose_enc_final)):
+            again = decode_cameras(enc[-1], batch.hw)
+            torch.testing.assert_close(cams.viewmats, again.viewmats)
+            torch.testing.assert_close(cams.Ks, again.Ks)
+        views = model.render_views(out, out.cameras_final, ("rgb", "depth", "sem", "sem_expanded"))
+        torch.testing.assert_close(views.features["rgb"], out.render_rgb)
+        torch.testing.assert_close(views.depth, out.render_depth)
+        torch.testing.assert_close(views.features["sem"], out.render_sem)
+        torch.testing.assert_close(views.features["sem_expanded"], out.sem_expanded)
+        torch.testing.assert_close(views.alpha, out.render_alpha)
+        only_depth = model.render_views(out, out.cameras_final, ("depth",))
+        assert only_depth.features == {} and torch.allclose(only_depth.depth, out.render_depth)
+    with pytest.raises(ValueError, match="subset of"):
+        model.render_views(out, out.cameras_final, ("normals",))
 
 
 def test_bf16_autocast_gives_float32_outputs_and_finite_gradients():
@@ -64,7 +87,7 @@ def test_bf16_autocast_gives_float32_outputs_and_finite_gradients():
     loss.backward()
     for name in ("render_rgb", "render_depth", "render_sem", "points", "importance"):
         assert getattr(out, name).dtype == torch.float32 and torch.isfinite(getattr(out, name)).all(), name
-    assert all(c.dtype == torch.float32 for c in out.cams_coarse + out.cams_final)
+    assert all(c.dtype == torch.float32 for c in out.pose_enc_coarse + out.pose_enc_final)
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
 
 

@@ -66,5 +66,5 @@ def test_model_switch_adds_the_tokens_and_they_move_the_cameras():
         for p in flowing.view_flow.parameters():
             p.add_(torch.randn_like(p))
         moved = flowing(batch.images)
-    assert not torch.allclose(out.cams_final[-1], moved.cams_final[-1])
-    assert not torch.allclose(out.cams_coarse[-1], moved.cams_coarse[-1])
+    assert not torch.allclose(out.pose_enc_final[-1], moved.pose_enc_final[-1])
+    assert not torch.allclose(out.pose_enc_coarse[-1], moved.pose_enc_coarse[-1])

@@ -7,7 +7,7 @@ import torch
 from render_scenes import NAMES, random_scene
 
 from unisplat.registry import RENDERERS
-from unisplat.render import GsplatRenderer, rasterize, render
+from unisplat.render import RasterSettings, SplatRenderer, rasterize, render
 from unisplat.render.gsplat_backend import gsplat_status
 from unisplat.types import Cameras, Gaussians
 
@@ -108,12 +108,24 @@ def test_registered_torch_renderer_matches_render():
     torch.testing.assert_close(got.features["rgb"], want.features["rgb"])
     with pytest.raises(ValueError, match="rasterize_mode"):
         RENDERERS.build("torch", rasterize_mode="fancy")
+    with pytest.raises(ValueError, match="unknown option"):
+        render(gaussians, cameras, channels=("rgb",), eps_2d=0.1)
+
+
+def test_settings_are_one_frozen_value():
+    settings = RasterSettings(eps2d=0.1, rasterize_mode="antialiased")
+    with pytest.raises(AttributeError):
+        settings.eps2d = 0.2  # type: ignore[misc]
+    gaussians, cameras = _gaussians_and_cameras(b=1, v=1)
+    got = SplatRenderer(settings)(gaussians, cameras, channels=("rgb",), mode="RGB")
+    want = render(gaussians, cameras, channels=("rgb",), mode="RGB", eps2d=0.1, rasterize_mode="antialiased")
+    torch.testing.assert_close(got.features["rgb"], want.features["rgb"])
 
 
 @pytest.mark.skipif(gsplat_status() is None, reason="gsplat and CUDA are available")
 def test_gsplat_backend_explains_what_is_missing():
     with pytest.raises(RuntimeError, match="gsplat"):
-        GsplatRenderer()
+        SplatRenderer(RasterSettings(backend="gsplat"))
     scene = random_scene(n=4)
     with pytest.raises(RuntimeError, match="backend='gsplat'"):
         rasterize(*(scene[k] for k in NAMES), 23, 19, backend="gsplat")

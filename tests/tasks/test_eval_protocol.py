@@ -17,6 +17,7 @@ from unisplat.tasks.eval_pose import POSE_SOURCES, PnPSettings, pnp_available, p
 from unisplat.tasks.eval_protocol import EvalProtocolTask
 from unisplat.tasks.eval_results import build_results, results_markdown, write_run_results
 from unisplat.tasks.eval_scores import ProtocolScores, overlap_tag
+from unisplat.models.unisplat import decode_cameras
 from unisplat.types import Gaussians
 
 from models.tiny import TINY_MODEL, tiny_model
@@ -59,10 +60,11 @@ def unprojected_gaussians(viewmats, Ks, per_view: int = 40, seed: int = 0) -> Ga
     )  # fmt: skip
 
 
-def fake_output(cams_final, cams_coarse, gaussians):
-    """The ModelOutput fields pose_sources reads."""
+def fake_output(pose_final, pose_coarse, gaussians):
+    """The ModelOutput fields pose_sources reads (the cameras decoded from the given encodings)."""
     return SimpleNamespace(
-        cams_final=[cams_final], cams_coarse=[cams_coarse], g_geo=gaussians, g_anchor=gaussians, g_app=gaussians
+        cameras_final=decode_cameras(pose_final, HW), cameras_coarse=decode_cameras(pose_coarse, HW),
+        g_geo=gaussians, g_anchor=gaussians, g_app=gaussians,
     )
 
 

@@ -183,7 +183,14 @@ def test_test_time_alignment_pulls_a_perturbed_target_pose_back():
     delta[:3, 3] = torch.tensor([0.03, -0.02, 0.0])
     start = Cameras(delta @ target.viewmats, target.Ks, target.hw)
     with torch.inference_mode():  # as in Lightning's test loop
-        aligned = align_target_poses(g, start, image, steps=30, lr=5e-3)
+        fresh: list = []  # the Gaussians, copied once with inference mode off (as the eval task does)
+
+        def render_rgb(cams):
+            if not fresh:
+                fresh.append(g.detached_copy())
+            return render(fresh[0], cams, mode="RGB").features["rgb"]
+
+        aligned = align_target_poses(render_rgb, start, image, steps=30, lr=5e-3)
         mse = lambda cams: (render(g, cams, mode="RGB").features["rgb"] - image).square().mean().item()  # noqa: E731
         assert mse(aligned) < 0.2 * mse(start)
     error = lambda cams: (cams.viewmats - target.viewmats).abs().max().item()  # noqa: E731

@@ -53,7 +53,7 @@ def test_output_and_loss_ignore_the_ground_truth_cameras():
     assert "render_rgb" in fields and "points" in fields
     for name in fields:
         assert torch.equal(getattr(a, name), getattr(b, name)), name
-    assert all(torch.equal(x, y) for x, y in zip(a.cams_final, b.cams_final))
+    assert all(torch.equal(x, y) for x, y in zip(a.pose_enc_final, b.pose_enc_final))
     assert torch.equal(a.g_app.means, b.g_app.means)
     assert torch.equal(loss_a, loss_b)
 

@@ -21,7 +21,6 @@ from typing import TYPE_CHECKING, Any
 import torch
 from lightning.pytorch import Callback, LightningModule, Trainer
 
-from unisplat.geometry.camera import decode_pose
 from unisplat.types import Batch, Gaussians, ModelOutput
 
 if TYPE_CHECKING:
@@ -206,9 +205,9 @@ def log_training_view(
     depth = output.render_depth[b].float()
     median = float(depth[depth > 0].median()) if (depth > 0).any() else float("nan")
     plane = 0.1 * median if median == median and median > 0 else None
-    for name, cams, color in (("coarse", output.cams_coarse, COARSE_COLOR), ("final", output.cams_final, FINAL_COLOR)):
-        viewmats, Ks = decode_pose(cams[-1][b].detach().float(), hw)
-        rl.log_cameras(rec, f"world/cams/{name}", viewmats, Ks, hw, color=color, label=name, plane_distance=plane)
+    for name, cams, color in (("coarse", output.cameras_coarse, COARSE_COLOR), ("final", output.cameras_final, FINAL_COLOR)):
+        viewmats, Ks = cams.viewmats[b].detach().float(), cams.Ks[b].detach().float()
+        rl.log_cameras(rec, f"world/cams/{name}", viewmats, Ks, cams.hw, color=color, label=name, plane_distance=plane)
     gt = batch.cameras
     rl.log_cameras(
         rec, "world/cams/gt", gt.viewmats[b], gt.Ks[b], gt.hw, color=GT_COLOR, label="gt", plane_distance=plane

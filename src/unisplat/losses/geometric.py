@@ -56,9 +56,13 @@ def point_loss(
     teacher_points: Float[Tensor, "b v h w 3"],
     teacher_conf: Float[Tensor, "b v h w"],
 ) -> Float[Tensor, ""]:
-    """L_point = mean(Ũ·‖P̃ − P‖₁) + mean|Ũ − U| over valid pixels (eq. 15), Ũ of mean 1 per view.
+    """L_point = mean(Ũ·‖P̃ − P‖₁) + mean|log U − log max(C̃, 1)| over valid pixels (eq. 15, DESIGN §5.8).
 
-    Valid pixels have finite teacher points and positive teacher confidence.
+    C̃ is the teacher's raw confidence and Ũ = C̃ / mean(C̃) per view (mean 1) weighs only the distance term.
+    The predicted U = 1 + eˣ ≥ 1 regresses C̃ in log space: VGGT's raw confidence is itself ≥ 1 and
+    heavy-tailed, so the log keeps the far tail from dominating, and targets below 1 (teachers on another
+    scale) are clamped to 1, so the minimum of the term is always reachable. Valid pixels have finite
+    teacher points and positive teacher confidence.
     """
     if points.shape != teacher_points.shape or points.shape[-1] != 3 or points.ndim != 5:
         raise ValueError(
@@ -72,7 +76,9 @@ def point_loss(
         )
     teacher_points, teacher_conf = teacher_points.float(), teacher_conf.float()
     valid = torch.isfinite(teacher_points).all(dim=-1) & torch.isfinite(teacher_conf) & (teacher_conf > 0)
+    raw = torch.where(valid, teacher_conf, 1.0)
     u_tilde = normalised_confidence(torch.where(valid, teacher_conf, 0.0), valid)
     safe_points = torch.where(valid[..., None], teacher_points, 0.0)
     distance = (safe_points - points.float()).abs().sum(dim=-1)  # ‖P̃ − P‖₁, [b, v, h, w]
-    return masked_mean(u_tilde * distance, valid) + masked_mean((u_tilde - conf.float()).abs(), valid)
+    log_error = (torch.log(conf.float().clamp_min(1e-6)) - torch.log(raw.clamp_min(1.0))).abs()
+    return masked_mean(u_tilde * distance, valid) + masked_mean(log_error, valid)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from torch import Tensor, nn
 
-from unisplat.geometry.camera import decode_pose
 from unisplat.losses.geometric import iterative_pose_loss, point_loss
 from unisplat.losses.importance import geometry_richness, importance_loss, teacher_depth
 from unisplat.losses.photometric import PerceptualLoss, photometric_l1
@@ -147,7 +146,7 @@ class UniSplatObjective(nn.Module):
             target = self._teacher(batch, "pose_enc", "use_pose")
             out["pose"] = sum(
                 iterative_pose_loss(cams, target, self.pose_gamma, self.huber_delta)
-                for cams in (output.cams_coarse, output.cams_final)
+                for cams in (output.pose_enc_coarse, output.pose_enc_final)
             )
         if self.use["point"]:
             out["point"] = point_loss(
@@ -162,8 +161,10 @@ class UniSplatObjective(nn.Module):
     def _recalibration_terms(self, output: ModelOutput, batch: Batch) -> dict[str, Tensor]:
         if not (self.use["recalib_geo"] or self.use["recalib_sem"] or self.use["recalib_geom"]):
             return {}
-        cams = output.cams_final[-1] if self.recalib_pose_grad else output.cams_final[-1].detach()
-        viewmats, Ks = decode_pose(cams, batch.hw)
+        cams = output.cameras_final if self.recalib_pose_grad else output.cameras_final.detach()
+        if cams.hw != batch.hw:
+            raise ValueError(f"UniSplatObjective: C_final is decoded at {cams.hw}, the batch images are {batch.hw}")
+        viewmats, Ks = cams.viewmats, cams.Ks
         out: dict[str, Tensor] = {}
         if self.use["recalib_geo"] or self.use["recalib_sem"]:
             reproj = reproject(

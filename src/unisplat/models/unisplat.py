@@ -36,8 +36,10 @@ from unisplat.models.masking import (
 )
 from unisplat.models.heads.view_flow import ViewFlowTokens
 from unisplat.registry import ENCODERS
-from unisplat.render import render
-from unisplat.types import Cameras, Gaussians, ModelOutput
+from unisplat.render import SplatRenderer
+from unisplat.types import Cameras, Gaussians, ModelOutput, RenderOutput
+
+VIEW_CHANNELS = ("rgb", "depth", "sem", "sem_expanded")
 
 
 def decode_cameras(enc: Float[Tensor, "b v 9"], image_hw: tuple[int, int]) -> Cameras:
@@ -148,6 +150,7 @@ class UniSplat(nn.Module):
         channels = [point_features * m for m in (1, 2, 4, 4)][: len(self.decoder.out_layers)]
         self.point_head = DPTPointHead(decoder_width, point_features, channels, prior_depth=init_depth)
         self.sem_expand = nn.Conv2d(sem_dim, teacher_sem_dim, 1)
+        self.renderer = SplatRenderer()
         self.camera_flow = camera_flow
         if camera_flow:
             dims = (self.encoder.embed_dim, self.decoder.embed_dim)
@@ -202,21 +205,30 @@ class UniSplat(nn.Module):
         cams_final = self.camera_final(dec.camera + flow[1])
         cam_f = decode_cameras(cams_final[-1], hw)
         g_anchor, anchor_latent = self.gaussian_anchor(self.local_gaussian_tokens(dec), g_geo)
-        renders = self.render_fine(g_anchor, anchor_latent, cam_f)
+        g_sem, g_app = self.fine_gaussians(g_anchor, anchor_latent)
+        views = self.render_sets(g_sem, g_app, cam_f, VIEW_CHANNELS)
         points, conf = self.point_head(dec.layers, dec.grid_hw, hw)
         return ModelOutput(
-            cams_coarse=cams_coarse,
-            cams_final=cams_final,
+            pose_enc_coarse=cams_coarse,
+            pose_enc_final=cams_final,
+            cameras_coarse=cam_c,
+            cameras_final=cam_f,
             g_geo=g_geo,
             importance=importance,
             enc_mask=enc_mask,
             dec_mask=dec_mask,
+            g_anchor=g_anchor,
+            g_sem=g_sem,
+            g_app=g_app,
+            render_rgb=views.features["rgb"],
+            render_depth=views.depth,
+            render_alpha=views.alpha,
+            render_sem=views.features["sem"],
+            sem_expanded=views.features["sem_expanded"],
             points=points,
             points_conf=conf,
             tokens=enc.tokens,
             cls=enc.pooled(),
-            extras={"cameras_coarse": cam_c, "cameras_final": cam_f},
-            **renders,
         )
 
     def local_gaussian_tokens(self, dec: DecoderOutput) -> Float[Tensor, "b v g c"]:
@@ -229,8 +241,7 @@ class UniSplat(nn.Module):
         local = F.adaptive_avg_pool2d(grid, self.gaussian_grid).flatten(2).transpose(1, 2)
         return dec.gaussian + local.reshape(b, v, -1, c)
 
-    @staticmethod
-    def importance_map(g_geo: Gaussians, cameras: Cameras) -> Float[Tensor, "b v 1 h w"]:
+    def importance_map(self, g_geo: Gaussians, cameras: Cameras) -> Float[Tensor, "b v 1 h w"]:
         """J (eq. 5) of G_geo at ``cameras``. Only β carries gradient: L_imp trains the importance scores, not
         the coarse geometry (whose blending weights σ_i·T_i are used as they are)."""
         carrier = dataclasses.replace(
@@ -242,29 +253,54 @@ class UniSplat(nn.Module):
             features={"importance": g_geo.features["importance"]},
         )
         frozen = Cameras(cameras.viewmats.detach(), cameras.Ks.detach(), cameras.hw)
-        return render(carrier, frozen, channels=("importance",), mode="RGB").features["importance"]
+        return self.renderer(carrier, frozen, channels=("importance",), mode="RGB").features["importance"]
 
-    def render_fine(self, g_anchor: Gaussians, anchor_latent: Tensor, cameras: Cameras) -> dict[str, Any]:
-        """Coarse-to-fine Gaussians (eq. 7–8) and their renders at C_final (G_anchor for all without it)."""
-        if self.coarse_to_fine:
-            g_sem, sem_latent = self.gaussian_sem(g_anchor, anchor_latent)
-            g_app, _ = self.gaussian_app(g_sem, sem_latent)
-            app = render(g_app, cameras, channels=("rgb",), mode="RGB+ED")
-            sem = render(g_sem, cameras, channels=("sem",), mode="RGB").features["sem"]
+    def fine_gaussians(self, g_anchor: Gaussians, anchor_latent: Tensor) -> tuple[Gaussians, Gaussians]:
+        """G_sem and G_app (eq. 7–8); without coarse-to-fine both are G_anchor."""
+        if not self.coarse_to_fine:
+            return g_anchor, g_anchor
+        g_sem, sem_latent = self.gaussian_sem(g_anchor, anchor_latent)
+        g_app, _ = self.gaussian_app(g_sem, sem_latent)
+        return g_sem, g_app
+
+    def render_views(
+        self, output: ModelOutput, cameras: Cameras, channels: tuple[str, ...] = ("rgb", "depth")
+    ) -> RenderOutput:
+        """Render ``output``'s scene at other ``cameras`` (e.g. target views): ``rgb`` / ``depth`` (expected
+        depth) from G_app, ``sem`` (S) from G_sem and ``sem_expanded`` (S at H/2 at the teacher's width, as
+        the OVSS protocol reads it). Returns the features by name, the depth (None unless asked) and the
+        alpha of the first set rendered (G_app's when rgb or depth is asked)."""
+        return self.render_sets(output.g_sem, output.g_app, cameras, channels)
+
+    def render_sets(
+        self, g_sem: Gaussians, g_app: Gaussians, cameras: Cameras, channels: tuple[str, ...]
+    ) -> RenderOutput:
+        """The named channels of :meth:`render_views` from G_sem / G_app (one pass when they are one set)."""
+        unknown = [c for c in channels if c not in VIEW_CHANNELS]
+        if isinstance(channels, str) or not channels or unknown:
+            raise ValueError(f"UniSplat.render_views: channels must be a non-empty subset of {VIEW_CHANNELS}, got {channels!r}")
+        want_depth = "depth" in channels
+        want_rgb = "rgb" in channels
+        want_sem = "sem" in channels or "sem_expanded" in channels
+        sets: list[tuple[Gaussians, tuple[str, ...], bool]] = []
+        if not self.coarse_to_fine and want_sem:  # one set (G_anchor): one pass
+            sets.append((g_app, ("rgb", "sem") if want_rgb else ("sem",), want_depth))
         else:
-            g_sem = g_app = g_anchor
-            app = render(g_anchor, cameras, channels=("rgb", "sem"), mode="RGB+ED")
-            sem = app.features["sem"]
-        return {
-            "g_anchor": g_anchor,
-            "g_sem": g_sem,
-            "g_app": g_app,
-            "render_rgb": app.features["rgb"],
-            "render_depth": app.depth,
-            "render_alpha": app.alpha,
-            "render_sem": sem,
-            "sem_expanded": self.expand_semantics(sem),
-        }
+            if want_rgb or want_depth:
+                sets.append((g_app, ("rgb",) if want_rgb else (), want_depth))
+            if want_sem:
+                sets.append((g_sem, ("sem",), False))
+        features: dict[str, Tensor] = {}
+        depth = alpha = None
+        for gaussians, names, with_depth in sets:
+            mode = ("RGB+ED" if with_depth else "RGB") if names else "ED"
+            out = self.renderer(gaussians, cameras, channels=names or ("rgb",), mode=mode)
+            features.update(out.features)
+            depth = out.depth if with_depth else depth
+            alpha = out.alpha if alpha is None else alpha
+        if "sem_expanded" in channels:
+            features["sem_expanded"] = self.expand_semantics(features["sem"])
+        return RenderOutput(features={c: features[c] for c in channels if c in features}, depth=depth, alpha=alpha)
 
     def expand_semantics(self, sem: Float[Tensor, "b v c h w"]) -> Float[Tensor, "b v d h2 w2"]:
         """Area-downsample S to H/2 and expand it to the teacher's width with the 1×1 conv (as LSM)."""
@@ -310,4 +346,4 @@ def load_unisplat(checkpoint: str, map_location: str | torch.device = "cpu") -> 
     return model
 
 
-__all__ = ["UniSplat", "decode_cameras", "load_unisplat"]
+__all__ = ["VIEW_CHANNELS", "UniSplat", "decode_cameras", "load_unisplat"]

@@ -5,6 +5,7 @@ Importing this package registers the renderers ``torch`` and ``gsplat`` in ``uni
 
 from unisplat.render.rasterize import rasterize
 from unisplat.render.render import render
-from unisplat.render.renderers import GsplatRenderer, SplatRenderer, TorchSplatRenderer
+from unisplat.render.renderers import SplatRenderer
+from unisplat.render.settings import RasterSettings
 
-__all__ = ["rasterize", "render", "SplatRenderer", "TorchSplatRenderer", "GsplatRenderer"]
+__all__ = ["rasterize", "render", "RasterSettings", "SplatRenderer"]

@@ -7,6 +7,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from unisplat.render.settings import RasterSettings
+
 
 def gsplat_status() -> str | None:
     """None when gsplat and a CUDA device are usable, else why not."""
@@ -20,9 +22,8 @@ def gsplat_status() -> str | None:
 
 
 def rasterize_gsplat(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, colors: Tensor,
-                     viewmats: Tensor, Ks: Tensor, width: int, height: int, *, near_plane: float,
-                     far_plane: float, eps2d: float, backgrounds: Tensor | None, render_mode: str,
-                     rasterize_mode: str, tile_size: int | None) -> tuple[Tensor, Tensor, dict[str, Any]]:  # fmt: skip
+                     viewmats: Tensor, Ks: Tensor, width: int, height: int, *, backgrounds: Tensor | None,
+                     render_mode: str, settings: RasterSettings) -> tuple[Tensor, Tensor, dict[str, Any]]:  # fmt: skip
     """gsplat's ``rasterization`` (unpacked, fp32, autocast off) with ``rasterize``'s arguments."""
     problem = gsplat_status()
     if problem is not None:
@@ -31,10 +32,11 @@ def rasterize_gsplat(means: Tensor, quats: Tensor, scales: Tensor, opacities: Te
         raise RuntimeError(f"rasterize(backend='gsplat') needs CUDA tensors, got tensors on {means.device}")
     from gsplat import rasterization
 
+    s = settings
     f32 = [x.float() for x in (means, quats, scales, opacities, colors, viewmats, Ks)]
     with torch.autocast(device_type="cuda", enabled=False):
         return rasterization(
-            *f32, width, height, near_plane=near_plane, far_plane=far_plane, eps2d=eps2d,
+            *f32, width, height, near_plane=s.near_plane, far_plane=s.far_plane, eps2d=s.eps2d,
             backgrounds=None if backgrounds is None else backgrounds.float(), render_mode=render_mode,
-            rasterize_mode=rasterize_mode, packed=False, tile_size=tile_size or 16,
+            rasterize_mode=s.rasterize_mode, packed=False, tile_size=s.tile_size or 16,
         )  # fmt: skip

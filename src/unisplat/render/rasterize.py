@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -11,6 +12,7 @@ from torch import Tensor
 
 from unisplat.render.composite import composite
 from unisplat.render.projection import project_gaussians
+from unisplat.render.settings import RasterSettings
 from unisplat.render.tiles import bin_gaussians
 from unisplat.render.validation import check_options, check_tensors
 
@@ -26,14 +28,10 @@ def rasterize(
     width: int,
     height: int,
     *,
-    near_plane: float = 0.01,
-    far_plane: float = 1e10,
-    eps2d: float = 0.3,
     backgrounds: Float[Tensor, "... c d"] | None = None,
     render_mode: str = "RGB",
-    rasterize_mode: str = "classic",
-    backend: str = "torch",
-    tile_size: int | None = None,
+    settings: RasterSettings | None = None,
+    **options: Any,
 ) -> tuple[Float[Tensor, "... c h w x"], Float[Tensor, "... c h w 1"], dict[str, Any]]:
     """Render Gaussians into every camera of their batch element (gsplat 1.5.3 ``rasterization`` semantics).
 
@@ -43,38 +41,37 @@ def rasterize(
             ([..., N, D]) or per camera ([..., C, N, D]).
         viewmats: world-to-camera extrinsics. Ks: pixel intrinsics (pixel centres at +0.5).
         width, height: image size in pixels.
-        near_plane, far_plane: depth range; Gaussians with camera z outside it are culled.
-        eps2d: screen-space dilation added to the 2-D covariance diagonal.
         backgrounds: [..., C, D] colour behind the Gaussians (depth channels always get 0).
         render_mode: "RGB" (the D channels), "D" (accumulated depth), "ED" (expected depth = D / alpha),
             "RGB+D" or "RGB+ED" (depth appended as the last channel).
-        rasterize_mode: "classic", or "antialiased" (opacity × sqrt(det Σ2d / det(Σ2d + eps2d·I))).
-        backend: "torch" (this module) or "gsplat" (CUDA kernels; needs the gsplat package and CUDA).
-        tile_size: tile edge in pixels; None picks the backend's fastest (torch: 8 on CPU, 16 on CUDA;
-            gsplat: 16). Every pixel a Gaussian can reach with α ≥ 1/255 lies inside its radius box, so the
-            tile size changes the work split, never the image.
+        settings: the rasterizer options (:class:`~unisplat.render.settings.RasterSettings`; default its defaults).
+        **options: single ``RasterSettings`` fields overriding ``settings`` (``near_plane``, ``far_plane``,
+            ``eps2d``, ``rasterize_mode``, ``backend``, ``tile_size``), as gsplat's ``rasterization`` takes them.
 
     Returns:
         render_colors [..., C, H, W, X], render_alphas [..., C, H, W, 1] and meta (radii, means2d, depths,
         conics, opacities, tile sizes, ...). Computation runs in fp32 (fp64 inputs stay fp64), even under
         autocast.
     """
-    check_options(width, height, near_plane, far_plane, eps2d, render_mode, rasterize_mode, backend, tile_size)
+    try:
+        settings = dataclasses.replace(settings or RasterSettings(), **options)
+    except TypeError as err:
+        known = [f.name for f in dataclasses.fields(RasterSettings)]
+        raise ValueError(f"rasterize: unknown option(s) {sorted(options)}; RasterSettings has {known}") from err
+    check_options(width, height, render_mode)
     check_tensors(means, quats, scales, opacities, colors, viewmats, Ks, backgrounds, render_mode)
-    options = dict(near_plane=near_plane, far_plane=far_plane, eps2d=eps2d, render_mode=render_mode,
-                   rasterize_mode=rasterize_mode)  # fmt: skip
-    if backend == "gsplat":
+    if settings.backend == "gsplat":
         from unisplat.render.gsplat_backend import rasterize_gsplat
 
         return rasterize_gsplat(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
-                                backgrounds=backgrounds, tile_size=tile_size, **options)  # fmt: skip
+                                backgrounds=backgrounds, render_mode=render_mode, settings=settings)  # fmt: skip
     dtype = torch.float64 if means.dtype == torch.float64 else torch.float32
     cast = [x.to(dtype) for x in (means, quats, scales, opacities, colors, viewmats, Ks)]
     bg = None if backgrounds is None else backgrounds.to(dtype)
-    if tile_size is None:
-        tile_size = 16 if means.device.type == "cuda" else 8
+    tile_size = settings.tile_size or (16 if means.device.type == "cuda" else 8)
     with torch.autocast(device_type=means.device.type, enabled=False):
-        return _rasterize_torch(*cast, width, height, backgrounds=bg, tile_size=tile_size, **options)
+        return _rasterize_torch(*cast, width, height, backgrounds=bg, render_mode=render_mode,
+                                settings=settings, tile_size=tile_size)  # fmt: skip
 
 
 def composited_channels(colors: Tensor, depths: Tensor, backgrounds: Tensor | None, render_mode: str):
@@ -90,12 +87,13 @@ def composited_channels(colors: Tensor, depths: Tensor, backgrounds: Tensor | No
     return colors, backgrounds
 
 
-def _rasterize_torch(means, quats, scales, opacities, colors, viewmats, Ks, width, height, *, near_plane,
-                     far_plane, eps2d, backgrounds, render_mode, rasterize_mode, tile_size):  # fmt: skip
+def _rasterize_torch(means, quats, scales, opacities, colors, viewmats, Ks, width, height, *, backgrounds,
+                     render_mode, settings: RasterSettings, tile_size: int):  # fmt: skip
     batch, n, n_cams = means.shape[:-2], means.shape[-2], viewmats.shape[-3]
-    proj = project_gaussians(means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, eps2d)
+    s = settings
+    proj = project_gaussians(means, quats, scales, viewmats, Ks, width, height, s.near_plane, s.far_plane, s.eps2d)
     opac = opacities.unsqueeze(-2).expand(*proj.depths.shape)
-    if rasterize_mode == "antialiased":
+    if s.rasterize_mode == "antialiased":
         opac = opac * proj.compensations
     channels, bg = composited_channels(colors, proj.depths, backgrounds, render_mode)
     images = math.prod(batch) * n_cams

@@ -8,6 +8,7 @@ import torch
 from torch import Tensor
 
 from unisplat.render.rasterize import rasterize
+from unisplat.render.settings import RasterSettings
 from unisplat.types import Cameras, Gaussians, RenderOutput
 
 
@@ -53,7 +54,8 @@ def render(
     channels: Sequence[str] = ("rgb",),
     mode: str = "RGB+ED",
     backgrounds: Tensor | Mapping[str, Tensor] | None = None,
-    **kw,
+    settings: RasterSettings | None = None,
+    **options,
 ) -> RenderOutput:
     """Render each batch element's Gaussians into all of its cameras at ``cameras.hw``.
 
@@ -64,7 +66,8 @@ def render(
         mode: "RGB" (features only), "RGB+D" / "RGB+ED" (features + accumulated / expected depth),
             "D" / "ED" (depth only: ``channels`` are ignored and ``features`` is empty).
         backgrounds: [b, v, Σc] tensor, or {name: tensor broadcastable to [b, v, c]} (missing names: 0).
-        **kw: further ``rasterize`` options (near_plane, far_plane, eps2d, rasterize_mode, backend, tile_size).
+        settings: the rasterizer options (:class:`~unisplat.render.settings.RasterSettings`).
+        **options: single ``RasterSettings`` fields overriding ``settings`` (as ``rasterize`` takes them).
 
     Returns:
         RenderOutput with features {name: [b, v, c, h, w]}, depth [b, v, 1, h, w] (None without depth)
@@ -84,7 +87,8 @@ def render(
     height, width = cameras.hw
     out, alpha, _ = rasterize(
         gaussians.means, gaussians.quats, gaussians.scales, gaussians.opacities, colors,
-        cameras.viewmats, cameras.Ks, width, height, backgrounds=bg, render_mode=mode, **kw,
+        cameras.viewmats, cameras.Ks, width, height, backgrounds=bg, render_mode=mode, settings=settings,
+        **options,
     )  # fmt: skip
     out, alpha = out.movedim(-1, -3), alpha.movedim(-1, -3)  # channels first
     depth = out[..., -1:, :, :] if mode != "RGB" else None

@@ -1,4 +1,4 @@
-"""Registered renderers: ``render`` with fixed options, as the object a model holds (``RENDERERS``)."""
+"""The renderer a model holds: ``render`` with one :class:`RasterSettings` (registered in ``RENDERERS``)."""
 
 from __future__ import annotations
 
@@ -9,31 +9,26 @@ from torch import Tensor
 from unisplat.registry import RENDERERS
 from unisplat.render.gsplat_backend import gsplat_status
 from unisplat.render.render import render
-from unisplat.render.validation import RASTERIZE_MODES
+from unisplat.render.settings import RasterSettings
 from unisplat.types import Cameras, Gaussians, RenderOutput
 
 
 class SplatRenderer:
-    """Calls ``render`` with this renderer's backend and rasterization options.
+    """Renders Gaussians at cameras with fixed rasterizer settings (the backend is one of them).
 
     Args:
-        near_plane: Gaussians closer than this camera z are culled.
-        far_plane: Gaussians farther than this camera z are culled.
-        eps2d: screen-space dilation (pixels²) added to every 2-D covariance.
-        rasterize_mode: "classic", or "antialiased" (opacity compensation for the dilation).
-        tile_size: tile edge in pixels (None: the backend's default); it never changes the image.
+        settings: the rasterizer options (near/far plane, eps2d, rasterize mode, backend, tile size). With
+            ``backend: gsplat`` construction raises a RuntimeError when gsplat or CUDA is missing.
     """
 
-    backend = "torch"
-
-    def __init__(self, near_plane: float = 0.01, far_plane: float = 1e10, eps2d: float = 0.3,
-                 rasterize_mode: str = "classic", tile_size: int | None = None) -> None:  # fmt: skip
-        if rasterize_mode not in RASTERIZE_MODES:
-            raise ValueError(
-                f"{type(self).__name__}: rasterize_mode must be one of {RASTERIZE_MODES}, got {rasterize_mode!r}"
-            )
-        self.options = dict(near_plane=near_plane, far_plane=far_plane, eps2d=eps2d,
-                            rasterize_mode=rasterize_mode, tile_size=tile_size)  # fmt: skip
+    def __init__(self, settings: RasterSettings = RasterSettings()) -> None:
+        if not isinstance(settings, RasterSettings):
+            raise TypeError(f"SplatRenderer: settings must be a RasterSettings, got {type(settings).__name__}")
+        if settings.backend == "gsplat":
+            problem = gsplat_status()
+            if problem is not None:
+                raise RuntimeError(f"SplatRenderer(backend='gsplat'): {problem}; use backend 'torch' instead")
+        self.settings = settings
 
     def __call__(
         self,
@@ -43,28 +38,22 @@ class SplatRenderer:
         mode: str = "RGB+ED",
         backgrounds: Tensor | Mapping[str, Tensor] | None = None,
     ) -> RenderOutput:
-        return render(gaussians, cameras, channels, mode, backgrounds, backend=self.backend, **self.options)
+        return render(gaussians, cameras, channels, mode, backgrounds, settings=self.settings)
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}({self.options})"
+        return f"SplatRenderer({self.settings})"
 
 
-@RENDERERS.register("torch")
-class TorchSplatRenderer(SplatRenderer):
-    """The pure-torch tile renderer (CPU and CUDA)."""
+def _backend_entry(backend: str):
+    def factory(**options) -> SplatRenderer:
+        return SplatRenderer(RasterSettings(backend=backend, **options))
 
-    backend = "torch"
+    factory.__name__ = factory.__qualname__ = f"{backend}_renderer"
+    factory.__doc__ = f"A ``SplatRenderer`` on the ``{backend}`` backend; keyword arguments are RasterSettings fields."
+    return factory
 
 
-@RENDERERS.register("gsplat")
-class GsplatRenderer(SplatRenderer):
-    """gsplat's CUDA kernels; constructing it without gsplat or CUDA raises a RuntimeError saying which."""
+RENDERERS.register("torch")(_backend_entry("torch"))
+RENDERERS.register("gsplat")(_backend_entry("gsplat"))
 
-    backend = "gsplat"
-
-    def __init__(self, near_plane: float = 0.01, far_plane: float = 1e10, eps2d: float = 0.3,
-                 rasterize_mode: str = "classic", tile_size: int | None = None) -> None:  # fmt: skip
-        problem = gsplat_status()
-        if problem is not None:
-            raise RuntimeError(f"GsplatRenderer: {problem}; use the 'torch' renderer instead")
-        super().__init__(near_plane, far_plane, eps2d, rasterize_mode, tile_size)
+__all__ = ["SplatRenderer"]

@@ -6,8 +6,6 @@ import torch
 from torch import Tensor
 
 RENDER_MODES = ("RGB", "D", "ED", "RGB+D", "RGB+ED")
-RASTERIZE_MODES = ("classic", "antialiased")
-BACKENDS = ("torch", "gsplat")
 
 
 def _expect_shape(name: str, x: object, shape: tuple[int, ...], layout: str) -> None:
@@ -28,23 +26,13 @@ def _expect_finite(named: dict[str, Tensor]) -> None:
             raise ValueError(f"rasterize: {name} contains NaN or Inf values")
 
 
-def check_options(width, height, near_plane, far_plane, eps2d, render_mode, rasterize_mode, backend, tile_size):
-    """Validate the scalar options."""
-    sizes = (("width", width), ("height", height)) + ((("tile_size", tile_size),) if tile_size is not None else ())
-    for name, value in sizes:
+def check_options(width, height, render_mode) -> None:
+    """Validate the image size and render mode (the other options are checked by ``RasterSettings``)."""
+    for name, value in (("width", width), ("height", height)):
         if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
             raise ValueError(f"rasterize: {name} must be a positive int, got {value!r}")
-    if not near_plane < far_plane:
-        raise ValueError(f"rasterize: near_plane ({near_plane}) must be < far_plane ({far_plane})")
-    if eps2d < 0:
-        raise ValueError(f"rasterize: eps2d must be >= 0, got {eps2d}")
-    for name, value, known in (
-        ("render_mode", render_mode, RENDER_MODES),
-        ("rasterize_mode", rasterize_mode, RASTERIZE_MODES),
-        ("backend", backend, BACKENDS),
-    ):
-        if value not in known:
-            raise ValueError(f"rasterize: {name} must be one of {known}, got {value!r}")
+    if render_mode not in RENDER_MODES:
+        raise ValueError(f"rasterize: render_mode must be one of {RENDER_MODES}, got {render_mode!r}")
 
 
 def check_tensors(means, quats, scales, opacities, colors, viewmats, Ks, backgrounds, render_mode) -> None:

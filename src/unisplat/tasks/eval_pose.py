@@ -20,7 +20,6 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
-from unisplat.models.unisplat import decode_cameras
 from unisplat.types import Gaussians, ModelOutput
 
 CAMERA_SOURCES = ("C_final", "C_coarse")
@@ -127,8 +126,9 @@ def pose_sources(
 
     The PnP entries are None when ``pnp`` is None (switched off) or OpenCV is missing.
     """
-    final = decode_cameras(output.cams_final[-1][:, :2], image_hw)
-    coarse = decode_cameras(output.cams_coarse[-1][:, :2], image_hw)
+    final, coarse = output.cameras_final.select(slice(0, 2)), output.cameras_coarse.select(slice(0, 2))
+    if final.hw != tuple(image_hw):
+        raise ValueError(f"pose_sources: the cameras are decoded at {final.hw}, the images are {tuple(image_hw)}")
     poses: dict[str, Tensor | None] = {"C_final": final.viewmats, "C_coarse": coarse.viewmats}
     use_pnp = pnp is not None and pnp_available()
     for name, gaussians, cams in (

@@ -11,7 +11,7 @@ the Rerun recording is the :class:`~unisplat.callbacks.eval_recording.EvalRecord
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -22,8 +22,7 @@ from torch import Tensor
 from unisplat.geometry.camera import transform_points
 from unisplat.metrics import OVSS_CLASSES, ovss_predict, psnr
 from unisplat.models.text import build_text_encoder
-from unisplat.models.unisplat import UniSplat, decode_cameras, load_unisplat
-from unisplat.render import render
+from unisplat.models.unisplat import UniSplat, load_unisplat
 from unisplat.tasks.eval_pose import POSE_SOURCES, PnPIntrinsics, PnPSettings, pnp_available, pose_sources
 from unisplat.tasks.eval_results import build_results, write_run_results
 from unisplat.tasks.eval_scores import ProtocolScores, overlap_tag, shared_lpips
@@ -206,7 +205,7 @@ class EvalProtocolTask(L.LightningModule):
         tags = [overlap_tag(o) for o in (batch.overlap or [None] * b)]
         output, seconds = self.reconstruct(ctx.images, warmup=batch_idx == 0 and self.hparams.timing_warmup)
         self.scores.update_time(seconds / b, int(valid.sum()))
-        context_cams = decode_cameras(output.cams_final[-1], ctx.hw)
+        context_cams = output.cameras_final
         source_labels = self._score_source(ctx, output, context_cams, valid)
         scale = target_scale(
             self.hparams.target_scale, context_cams, ctx.cameras, output.render_depth[:, :, 0], ctx.depth
@@ -256,17 +255,27 @@ class EvalProtocolTask(L.LightningModule):
         if self.hparams.pose_alignment:
             lpips_net = self.scores.source_nvs.lpips_net
             cams = align_target_poses(
-                output.g_app, cams, tgt.images, self.hparams.pose_alignment_steps, self.hparams.pose_alignment_lr,
-                lpips_net, self.hparams.pose_alignment_lpips_weight,
+                self._rgb_renderer(output), cams, tgt.images, self.hparams.pose_alignment_steps,
+                self.hparams.pose_alignment_lr, lpips_net, self.hparams.pose_alignment_lpips_weight,
             )  # fmt: skip
-        app = render(output.g_app, cams, channels=("rgb",), mode="RGB+ED")
-        rgb = app.features["rgb"]
-        labels = None
-        if tgt.labels is not None and self.text_embeddings is not None:
-            sem = render(output.g_sem, cams, channels=("sem",), mode="RGB").features["sem"]
-            labels = self._predict_labels(self.model.expand_semantics(sem), tgt.labels.shape[-2:])
+        with_labels = tgt.labels is not None and self.text_embeddings is not None
+        views = self.model.render_views(output, cams, ("rgb", "depth", "sem_expanded") if with_labels else ("rgb", "depth"))
+        rgb = views.features["rgb"]
+        labels = self._predict_labels(views.features["sem_expanded"], tgt.labels.shape[-2:]) if with_labels else None
         self.scores.update_target(valid, tags, rgb, tgt.images, labels, tgt.labels)
-        return rgb, app.depth, labels, cams
+        return rgb, views.depth, labels, cams
+
+    def _rgb_renderer(self, output: ModelOutput):
+        """``cameras -> rgb`` of ``output``'s G_app through the model (for the test-time pose alignment, which
+        calls it with gradients on: the Gaussians are copied there, outside inference mode, once)."""
+        copies: list[ModelOutput] = []
+
+        def render_rgb(cameras: Cameras) -> Tensor:
+            if not copies:
+                copies.append(_fresh_output(output))
+            return self.model.render_views(copies[0], cameras, ("rgb",)).features["rgb"]
+
+        return render_rgb
 
     def _score_pose(
         self, ctx: Batch, output: ModelOutput, valid: Tensor, tags: list[str | None]
@@ -367,6 +376,12 @@ class EvalProtocolTask(L.LightningModule):
         for name, value in flat.items():
             if value is not None and value == value:
                 self.log(f"test/{name}", float(value), sync_dist=True)  # equal on every rank (synced metrics)
+
+
+def _fresh_output(output: ModelOutput) -> ModelOutput:
+    """The output with fresh detached copies of G_sem / G_app (made outside inference mode, so they may take
+    part in autograd)."""
+    return replace(output, g_sem=output.g_sem.detached_copy(), g_app=output.g_app.detached_copy())
 
 
 __all__ = ["EvalProtocolTask", "EvalStep"]

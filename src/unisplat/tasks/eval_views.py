@@ -13,7 +13,7 @@ target's ground-truth pose in the predicted frame. Intrinsics are the target's g
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Callable, Literal
 
 import torch
 import torch.nn.functional as F
@@ -21,7 +21,7 @@ from jaxtyping import Bool, Float
 from torch import Tensor, nn
 
 from unisplat.geometry.camera import closed_form_inverse_se3
-from unisplat.types import Cameras, Gaussians
+from unisplat.types import Cameras
 
 ScaleMode = Literal["baseline", "depth"]
 SCALE_MODES = ("baseline", "depth")
@@ -130,26 +130,8 @@ def so3_exp(omega: Float[Tensor, "... 3"]) -> Float[Tensor, "... 3 3"]:
     return torch.linalg.matrix_exp(skew)
 
 
-def _fresh(gaussians: Gaussians) -> Gaussians:
-    """A detached copy made outside inference mode (tensors that may take part in autograd)."""
-
-    def copy(t: Tensor | None) -> Tensor | None:
-        return None if t is None else t.detach().clone()
-
-    g = gaussians
-    return Gaussians(
-        means=copy(g.means),
-        quats=copy(g.quats),
-        scales=copy(g.scales),
-        opacities=copy(g.opacities),
-        features={name: copy(t) for name, t in g.features.items()},
-        view_ids=copy(g.view_ids),
-        source_px=copy(g.source_px),
-    )
-
-
 def align_target_poses(
-    gaussians: Gaussians,
+    render_rgb: Callable[[Cameras], Float[Tensor, "b t 3 h w"]],
     cameras: Cameras,
     images: Float[Tensor, "b t 3 h w"],
     steps: int = 100,
@@ -159,10 +141,9 @@ def align_target_poses(
 ) -> Cameras:
     """NoPoSplat's test-time pose alignment: with the Gaussians frozen, refine each target pose by ``steps``
     Adam steps (lr ``lr``) on a left-multiplied SE(3) update, minimising MSE (+ ``lpips_weight``·LPIPS when
-    ``lpips_net`` is given) between the G_app render and the target image. Runs with gradients also under
-    ``torch.inference_mode`` (Lightning's test loop)."""
-    from unisplat.render import render
-
+    ``lpips_net`` is given) between ``render_rgb(cameras)`` (the G_app render, ``UniSplat.render_views``) and
+    the target image. Runs with gradients also under ``torch.inference_mode`` (Lightning's test loop):
+    ``render_rgb`` is called with inference mode off and must render tensors made there."""
     if steps < 0 or lr <= 0:
         raise ValueError(f"align_target_poses: need steps >= 0 and lr > 0, got {steps}, {lr}")
     if images.shape[:2] != cameras.viewmats.shape[:2]:
@@ -170,7 +151,6 @@ def align_target_poses(
             f"align_target_poses: images {tuple(images.shape)} and cameras {tuple(cameras.viewmats.shape)} disagree"
         )
     with torch.inference_mode(False), torch.enable_grad():
-        frozen = _fresh(gaussians)
         base = cameras.viewmats.detach().clone().float()
         Ks, target = cameras.Ks.detach().clone().float(), images.detach().clone().float()
         omega = torch.zeros(*base.shape[:2], 3, device=base.device, requires_grad=True)
@@ -184,7 +164,7 @@ def align_target_poses(
 
         for _ in range(steps):
             optimizer.zero_grad(set_to_none=True)
-            rgb = render(frozen, Cameras(current(), Ks, cameras.hw), channels=("rgb",), mode="RGB").features["rgb"]
+            rgb = render_rgb(Cameras(current(), Ks, cameras.hw))
             loss = F.mse_loss(rgb, target, reduction="none").mean(dim=(-3, -2, -1)).sum()
             if lpips_net is not None and lpips_weight > 0:
                 from unisplat.metrics.perceptual import lpips_distance
