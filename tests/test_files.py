@@ -26,3 +26,11 @@ def test_a_failed_write_keeps_the_old_file_and_removes_the_temporary(tmp_path, m
     with pytest.raises(OSError, match="disk full"):
         write_text_atomic(path, "new")
     assert path.read_text() == "old" and os.listdir(tmp_path) == ["index.json"]
+
+
+def test_bytes_are_written_whole_and_unchanged(tmp_path):
+    from unisplat.files import write_bytes_atomic
+
+    data = bytes(range(256)) * 3
+    path = write_bytes_atomic(tmp_path / "sub" / "blob.bin", data)
+    assert path.read_bytes() == data and os.listdir(path.parent) == ["blob.bin"]

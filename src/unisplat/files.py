@@ -14,12 +14,17 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
     The folder is created if missing; on any failure the temporary file is removed and ``path`` is untouched.
     Returns ``path`` as a :class:`~pathlib.Path`.
     """
+    return write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (as :func:`write_text_atomic`); returns ``path`` as a Path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -29,4 +34,4 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
     return path
 
 
-__all__ = ["write_text_atomic"]
+__all__ = ["write_bytes_atomic", "write_text_atomic"]
