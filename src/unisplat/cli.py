@@ -15,6 +15,10 @@ Training and evaluation (LightningCLI; any LightningModule / DataModule by class
   test       --config CFG.yaml [--model.checkpoint CKPT]
   predict    --config CFG.yaml
 
+Reconstruction:
+  reconstruct   your photos in: 3DGS .ply, COLMAP / nerfstudio cameras, depth, semantics, Rerun
+                (unisplat reconstruct IMAGES_OR_DIR --checkpoint CKPT --out DIR; --help for options)
+
 Data and tools:
   data synth    generate the built-in synthetic dataset      (unisplat data synth --help)
   data inspect  validate shards, print their schema, write a Rerun recording
@@ -97,6 +101,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         from unisplat.data.commands import main as data_main
 
         data_main(rest)
+    elif command == "reconstruct":
+        from unisplat.reconstruction.command import main as reconstruct_main
+
+        reconstruct_main(rest)
     elif command == "grid":
         from unisplat.grid import main as grid_main
 
