@@ -188,3 +188,41 @@ def test_reconstruct_help_answers_without_importing_torch():
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
     assert done.returncode == 0, done.stderr
     assert "--gaussians {app,sem,anchor,geo}" in done.stdout and "--sh-degree" in done.stdout
+
+
+def test_unisplat_predict_writes_every_clip_of_a_shard_set_under_its_key(tmp_path):
+    """The real predict config through the CLI, on a 3-scene synthetic test split at 48² (model at 32²)."""
+    from unisplat.cli import make_cli
+    from unisplat.data.shards import read_index
+    from unisplat.data.synthetic import ensure_synthetic
+
+    root = ensure_synthetic(tmp_path / "synth", {"test": 3}, views=3, res=48)
+    ckpt = save_checkpoint(tmp_path / "tiny.ckpt")
+    out = tmp_path / "predictions"
+    config = Path(__file__).resolve().parents[2] / "configs" / "predict" / "reconstruct.yaml"
+    make_cli(["predict", "--config", str(config), f"--model.checkpoint={ckpt}", f"--model.output_dir={out}",
+              "--model.recording=false", f"--data.root={root}", "--data.synthetic=null", "--data.eval_batch_size=2",
+              f"--trainer.default_root_dir={tmp_path}"])  # fmt: skip
+    keys = sorted(p.name for p in out.iterdir())
+    assert len(keys) == read_index(root / "test")["samples"] == 3
+    index = json.loads((root / "test" / "evaluation_index.json").read_text())
+    for key in keys:
+        clip = out / key
+        names = [f"view_{i:03d}.png" for i in index[key]["context"]]
+        colmap = read_colmap_text(clip / "sparse" / "0")
+        assert sorted(colmap["images"]) == sorted(names)
+        for name in names:
+            assert colmap_camera(colmap, name)[2] == (48, 48)  # cameras at the shards' resolution
+            assert Image.open(clip / "images" / name).size == (48, 48)
+        assert read_gaussians_ply(clip / "gaussians.ply").means.shape[1] == 2 * 16 * 2 * 2
+        assert np.load(clip / "relevance_pixels.npy").shape == (3, 2, 32, 32)  # chair, table, floor
+        assert (clip / "transforms.json").is_file() and (clip / "semantics.npy").is_file()
+
+
+def test_sample_keys_that_could_leave_the_output_folder_are_refused(tmp_path):
+    from unisplat.reconstruction.result import output_folder
+
+    assert output_folder(tmp_path, "scene_001/clip-2") == tmp_path / "scene_001" / "clip-2"
+    for key in ("../escape", "/abs", "a/../b", "", "a b", "a//b"):
+        with pytest.raises(ValueError, match="cannot name an output folder"):
+            output_folder(tmp_path, key)
