@@ -21,7 +21,7 @@ from unisplat.render import render
 from unisplat.viz.recording import read_recording
 
 from export.readers import colmap_camera, nerfstudio_cameras, read_colmap_text
-from models.tiny import TINY_MODEL, tiny_model
+from models.tiny import tiny_model
 
 PHOTO_SIZES = [(48, 64), (40, 40), (70, 50)]  # (h, w): landscape, square, portrait
 
@@ -109,7 +109,7 @@ def test_depth_semantics_queries_and_recording_are_written(scene):
         assert Image.open(out / "depth" / f"{photo.stem}.png").size == (w, h)
     sem = np.load(out / "semantics.npy")
     n = rec.gaussians.means.shape[1]
-    assert sem.shape == (n, TINY_MODEL["teacher_sem_dim"])
+    assert sem.shape == (n, model.semantic_width)
     # the per-Gaussian semantics are the model's 1×1 expansion applied to each Gaussian's γ
     gamma = rec.gaussians.features["sem"][0].T[None, :, :, None]  # [1, sem_dim, n, 1] as an image
     expanded = model.network.sem_expand(gamma)[0, :, :, 0].T

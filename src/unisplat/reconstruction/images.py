@@ -153,7 +153,7 @@ def read_image(path: str | os.PathLike) -> tuple[np.ndarray, bool]:
             orientation = img.getexif().get(EXIF_ORIENTATION, 1)
             oriented = ImageOps.exif_transpose(img)
             rgb = _to_rgb(oriented)
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
+    except (UnidentifiedImageError, Image.DecompressionBombError, OSError, ValueError, SyntaxError) as e:
         raise ValueError(f"reconstruct: cannot read image {path}: {e}") from e
     if rgb.ndim != 3 or rgb.shape[-1] != 3 or min(rgb.shape[:2]) < 1:
         raise ValueError(f"reconstruct: image {path} decoded to shape {rgb.shape}, expected [H, W, 3]")

@@ -141,7 +141,7 @@ class ReconstructionModel:
     ) -> Reconstruction:
         """The :class:`Reconstruction` of scene ``index`` of a batched forward pass."""
         g = _sample(_gaussian_set(output, gaussians), index)
-        cams = final_cameras(output)
+        cams = output.cameras_final  # C_final at the input size
         one = slice(index, index + 1)
         cameras = Cameras(cams.viewmats[one].float().cpu(), cams.Ks[one].float().cpu(), cams.hw)
         semantic_maps = output.sem_expanded[index].detach().float().cpu()  # [v, c, h/2, w/2]
@@ -176,11 +176,6 @@ class ReconstructionModel:
         rec.text_encoder = f"{encoder.name}@{encoder.version}"
 
 
-def final_cameras(output: ModelOutput) -> Cameras:
-    """C_final of a forward pass at the input size."""
-    return output.extras["cameras_final"]
-
-
 def load_model(
     checkpoint: str | os.PathLike, device: str | torch.device = "cpu", text_encoder: str | None = None
 ) -> ReconstructionModel:
@@ -201,4 +196,4 @@ def load_model(
     return ReconstructionModel(network, text_encoder=text_encoder, device=device)
 
 
-__all__ = ["ReconstructionModel", "cosine", "final_cameras", "load_model"]
+__all__ = ["ReconstructionModel", "cosine", "load_model"]
