@@ -30,7 +30,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 from PIL import Image
 
 import unisplat
@@ -41,15 +40,19 @@ ROOT = Path(__file__).resolve().parents[2]
 CONFIGS = {"tiny": ROOT / "configs/pretrain/tiny.yaml", "small_128": ROOT / "configs/pretrain/small_128.yaml"}
 
 
-def model_config(config: Path) -> dict:
-    """The ``UniSplat`` init_args of a pretraining YAML."""
-    model = yaml.safe_load(config.read_text())["model"]["init_args"]["model"]
-    return dict(model.get("init_args", {}))
+def build_network(config: Path) -> UniSplat:
+    """The ``UniSplat`` of a pretraining YAML, as LightningCLI instantiates it (random weights, CPU trainer)."""
+    from unisplat.cli import make_cli
+
+    args = ["--config", str(config), "--trainer.logger=false", "--trainer.callbacks=[]", "--trainer.accelerator=cpu",
+            "--trainer.devices=1", "--trainer.strategy=auto", "--trainer.precision=32-true", "--trainer.num_nodes=1"]  # fmt: skip
+    return make_cli(args, run=False).model.model
 
 
 def save_random_checkpoint(config: Path, path: Path) -> tuple[Path, int]:
+    """A checkpoint in ``unisplat fit``'s layout (hyper-parameters + ``model.`` weights) of a random network."""
     torch.manual_seed(0)
-    network = UniSplat(**model_config(config))
+    network = build_network(config)
     state = {f"model.{k}": v for k, v in network.state_dict().items()}
     torch.save({"hyper_parameters": {"model_config": network.config}, "state_dict": state}, path)
     return path, sum(p.numel() for p in network.parameters())
