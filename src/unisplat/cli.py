@@ -24,6 +24,7 @@ Data and tools:
   data inspect  validate shards, print their schema, write a Rerun recording
   list          the registered components (encoders, heads, renderers, losses, text encoders)
   grid          run an ablation grid of configs               (unisplat grid --help)
+  export        CKPT --out DIR: the encoder alone (safetensors) for unisplat.load_encoder
 
 `unisplat <command> --help` describes each command's options.
 """
@@ -109,6 +110,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         from unisplat.grid import main as grid_main
 
         grid_main(rest)
+    elif command == "export":
+        from unisplat.export.command import main as export_main
+
+        export_main(rest)
     elif command in LIGHTNING_COMMANDS:
         make_cli(argv)
     else:
