@@ -1,0 +1,87 @@
+# Depth fine-tuning on the tiny UniSplat (CPU): a DPT head on two encoder and two decoder layers, encoder frozen,
+# decoder fine-tuned with layer-wise lr decay; scale-invariant log loss + gradient term against the synthetic
+# metric depth of the context views. The backbone is configs/pretrain/tiny.yaml's network, so its checkpoint loads:
+#   unisplat fit  --config configs/downstream/depth_tiny.yaml --model.pretrained runs/pretrain_tiny/version_0/checkpoints/last.ckpt
+#   unisplat test --config configs/downstream/depth_tiny.yaml --ckpt_path runs/downstream_depth_tiny/version_0/checkpoints/last.ckpt
+# Without --model.pretrained the backbone is randomly initialised (the comparison row). `unisplat test` writes
+# results.json / results.md (Table 1 layout: rel / τ with and without median alignment) into the run's log dir.
+seed_everything: 0
+trainer:
+  accelerator: cpu
+  devices: 1
+  precision: 32-true
+  max_steps: 200
+  max_time: "00:00:04:00"
+  limit_val_batches: 2
+  log_every_n_steps: 10
+  num_sanity_val_steps: 0
+  default_root_dir: runs/downstream_depth_tiny
+  logger:
+    class_path: lightning.pytorch.loggers.CSVLogger
+    init_args:
+      save_dir: runs
+      name: downstream_depth_tiny
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        save_last: true
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args:
+        logging_interval: step
+model:
+  class_path: unisplat.tasks.downstream.DepthTask
+  init_args:
+    pretrained: null               # a PretrainTask checkpoint: --model.pretrained CKPT (null = random init)
+    freeze: encoder                # encoder | encoder+decoder | none
+    backbone:
+      class_path: unisplat.tasks.downstream.UniSplatBackbone
+      init_args:
+        encoder_layers: [1, 3]     # of the 4 encoder blocks (the last after the final norm)
+        decoder_layers: [0, 1]     # of the 2 decoder blocks
+        model:                     # = configs/pretrain/tiny.yaml's network
+          class_path: unisplat.models.UniSplat
+          init_args:
+            encoder: vit_tiny_test
+            image_size: [64, 64]
+            patch_size: 8
+            encoder_width: 96
+            encoder_depth: 4
+            encoder_heads: 4
+            num_registers: 2
+            gaussian_grid: [8, 8]
+            decoder_width: 96
+            decoder_depth: 2
+            decoder_heads: 4
+            camera_iterations: 2
+            camera_trunk_depth: 1
+            sem_children: 4
+            app_children: 4
+            camera_flow: true
+            sem_dim: 64
+            teacher_sem_dim: 64
+            init_depth: 2.0
+            point_features: 32
+    head:
+      class_path: unisplat.tasks.downstream.DPTDepthHead
+      init_args:
+        features: 32
+        init_depth: 2.0
+    loss:
+      class_path: unisplat.tasks.downstream.DepthLoss
+      init_args:
+        variance_focus: 0.5
+        lambda_grad: 0.5
+    lr: 1.0e-3
+    layer_decay: 0.75
+    weight_decay: 0.05
+    warmup_steps: 10
+    total_steps: 200
+data:
+  class_path: unisplat.data.datamodule.MultiViewDataModule
+  init_args:
+    root: data/synth
+    batch_size: 4
+    image_size: [64, 64]
+    n_context: 2
+    n_target: 1
+    synthetic: {}                  # as configs/pretrain/tiny.yaml: generate data/synth when missing

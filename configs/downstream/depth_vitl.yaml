@@ -1,0 +1,73 @@
+# Depth fine-tuning at paper size: the ViT-L/16 UniSplat of configs/pretrain/paper_vitl.yaml with a DPT head on
+# encoder blocks 11 and 23 and decoder blocks 3 and 7 (the DPT recipe: four layers, shallow to deep), encoder
+# frozen, decoder fine-tuned with layer-wise lr decay 0.75; 256² inputs, 2 context views, bf16 on GPUs.
+#   unisplat fit --config configs/downstream/depth_vitl.yaml --model.pretrained CKPT --data.root DATA
+#   unisplat test --config configs/downstream/depth_vitl.yaml --ckpt_path RUN/checkpoints/last.ckpt --data.root DATA
+seed_everything: 0
+trainer:
+  accelerator: gpu
+  devices: 8
+  strategy: ddp
+  precision: bf16-mixed
+  max_steps: 20000
+  val_check_interval: 2000
+  limit_val_batches: 50
+  log_every_n_steps: 50
+  gradient_clip_val: 1.0
+  default_root_dir: runs/downstream_depth_vitl
+  logger:
+    class_path: lightning.pytorch.loggers.CSVLogger
+    init_args:
+      save_dir: runs
+      name: downstream_depth_vitl
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        save_last: true
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args:
+        logging_interval: step
+model:
+  class_path: unisplat.tasks.downstream.DepthTask
+  init_args:
+    pretrained: null               # the paper_vitl pretraining checkpoint: --model.pretrained CKPT
+    freeze: encoder
+    backbone:
+      class_path: unisplat.tasks.downstream.UniSplatBackbone
+      init_args:
+        encoder_layers: [11, 23]
+        decoder_layers: [3, 7]
+        model:                     # = configs/pretrain/paper_vitl.yaml's network
+          class_path: unisplat.models.UniSplat
+          init_args:
+            encoder: vit_large
+            image_size: [256, 256]
+            gaussian_grid: [16, 16]
+            decoder_width: 512
+            decoder_depth: 8
+            decoder_heads: 8
+            sem_children: 10
+            app_children: 10
+            teacher_sem_dim: 512
+            grad_checkpointing: true
+    head:
+      class_path: unisplat.tasks.downstream.DPTDepthHead
+      init_args:
+        features: 256
+        init_depth: 2.5
+    loss:
+      class_path: unisplat.tasks.downstream.DepthLoss
+    lr: 1.0e-4
+    layer_decay: 0.75
+    weight_decay: 0.05
+    warmup_steps: 1000
+    total_steps: 20000
+data:
+  class_path: unisplat.data.datamodule.MultiViewDataModule
+  init_args:
+    root: data/scannet
+    batch_size: 4
+    num_workers: 8
+    image_size: [256, 256]
+    n_context: 2
+    n_target: 1

@@ -1,0 +1,79 @@
+# Linear depth probe on the tiny UniSplat: frozen encoder, one 1×1 convolution of the last encoder layer's patch
+# tokens to log-depth (upsampled bilinearly), scale-invariant log loss; the standard read-out of representation
+# quality. Same backbone as configs/pretrain/tiny.yaml:
+#   unisplat fit  --config configs/downstream/probe_depth_tiny.yaml --model.pretrained runs/pretrain_tiny/version_0/checkpoints/last.ckpt
+#   unisplat test --config configs/downstream/probe_depth_tiny.yaml --ckpt_path runs/downstream_probe_depth_tiny/version_0/checkpoints/last.ckpt
+seed_everything: 0
+trainer:
+  accelerator: cpu
+  devices: 1
+  precision: 32-true
+  max_steps: 200
+  max_time: "00:00:03:00"
+  limit_val_batches: 2
+  log_every_n_steps: 10
+  num_sanity_val_steps: 0
+  default_root_dir: runs/downstream_probe_depth_tiny
+  logger:
+    class_path: lightning.pytorch.loggers.CSVLogger
+    init_args:
+      save_dir: runs
+      name: downstream_probe_depth_tiny
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        save_last: true
+model:
+  class_path: unisplat.tasks.downstream.DepthTask
+  init_args:
+    pretrained: null
+    freeze: encoder
+    backbone:
+      class_path: unisplat.tasks.downstream.UniSplatBackbone
+      init_args:
+        encoder_layers: [-1]
+        model:
+          class_path: unisplat.models.UniSplat
+          init_args:
+            encoder: vit_tiny_test
+            image_size: [64, 64]
+            patch_size: 8
+            encoder_width: 96
+            encoder_depth: 4
+            encoder_heads: 4
+            num_registers: 2
+            gaussian_grid: [8, 8]
+            decoder_width: 96
+            decoder_depth: 2
+            decoder_heads: 4
+            camera_iterations: 2
+            camera_trunk_depth: 1
+            sem_children: 4
+            app_children: 4
+            camera_flow: true
+            sem_dim: 64
+            teacher_sem_dim: 64
+            init_depth: 2.0
+            point_features: 32
+    head:
+      class_path: unisplat.tasks.downstream.LinearDepthHead
+      init_args:
+        init_depth: 2.0
+    loss:
+      class_path: unisplat.tasks.downstream.DepthLoss
+      init_args:
+        lambda_grad: 0.0
+    lr: 1.0e-2
+    layer_decay: 1.0
+    weight_decay: 0.0
+    warmup_steps: 10
+    total_steps: 200
+data:
+  class_path: unisplat.data.datamodule.MultiViewDataModule
+  init_args:
+    root: data/synth
+    batch_size: 4
+    image_size: [64, 64]
+    n_context: 2
+    n_target: 1
+    synthetic: {}
