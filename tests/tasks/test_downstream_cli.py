@@ -57,7 +57,7 @@ def test_fit_from_a_pretraining_checkpoint_test_reload_and_export(tmp_path):
     for align in ("median", "none"):
         assert 0 <= results["source"]["depth"][align]["rel"] and 0 <= results["source"]["depth"][align]["tau"] <= 100
     markdown = (tmp_path / "res" / "results.md").read_text()
-    assert "Source View DE rel" in markdown and "(median alignment)" in markdown and "(none alignment)" in markdown
+    assert "Source View DE rel" in markdown and "(median-aligned)" in markdown and "(unaligned)" in markdown
 
     main(["export", str(last), "--out", str(tmp_path / "enc")])
     encoder = load_encoder(tmp_path / "enc")

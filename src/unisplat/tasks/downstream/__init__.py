@@ -1,6 +1,9 @@
-"""Downstream tasks on a pretrained UniSplat: the shared base, depth fine-tuning, linear probes."""
+"""Downstream tasks on a pretrained UniSplat: the shared base, depth fine-tuning, linear probes.
 
-from unisplat.tasks.downstream.backbone import BackboneFeatures, UniSplatBackbone
+The timm comparison backbone (optional ``timm``) is :mod:`unisplat.tasks.downstream.timm_backbone`.
+"""
+
+from unisplat.tasks.downstream.backbone import Backbone, BackboneFeatures, UniSplatBackbone
 from unisplat.tasks.downstream.base import DownstreamTask
 from unisplat.tasks.downstream.depth import DepthTask
 from unisplat.tasks.downstream.heads import DPTDepthHead, LinearDepthHead, LinearSegmentationHead
@@ -8,6 +11,7 @@ from unisplat.tasks.downstream.losses import DepthLoss, SegmentationLoss
 from unisplat.tasks.downstream.segmentation import SegmentationTask
 
 __all__ = [
+    "Backbone",
     "BackboneFeatures",
     "DPTDepthHead",
     "DepthLoss",

@@ -9,13 +9,15 @@ the encoder's final norm and the decoder's input projection next, then the decod
 
 from __future__ import annotations
 
+import abc
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any, Sequence
 
 import torch
 from jaxtyping import Float
 from torch import Tensor, nn
 
+from unisplat.models.encoder import MultiViewEncoder
 from unisplat.models.unisplat import UniSplat, load_unisplat
 
 
@@ -34,7 +36,46 @@ def _check_layers(layers: Sequence[int], depth: int, name: str) -> list[int]:
     return [int(i) for i in out]
 
 
-class UniSplatBackbone(nn.Module):
+class Backbone(nn.Module, abc.ABC):
+    """What a downstream task needs from the network under its head (:class:`UniSplatBackbone`, or a
+    comparison encoder such as :class:`~unisplat.tasks.downstream.timm_backbone.TimmBackbone`)."""
+
+    @property
+    @abc.abstractmethod
+    def out_dims(self) -> list[int]:
+        """Channel width of each layer ``forward`` returns."""
+
+    @property
+    @abc.abstractmethod
+    def config(self) -> dict[str, Any]:
+        """What the backbone is (written to results.json)."""
+
+    @abc.abstractmethod
+    def read_layers(self) -> dict[str, list[int]]:
+        """The blocks it reads, by part."""
+
+    @abc.abstractmethod
+    def parts(self) -> dict[str, nn.Module]:
+        """The modules it runs, by the names ``freeze`` uses (``encoder``, ``decoder``)."""
+
+    @abc.abstractmethod
+    def layer_ids(self) -> tuple[dict[str, int], int]:
+        """Layer id of every parameter it runs (names relative to it) and the head's (top) layer id."""
+
+    @abc.abstractmethod
+    def load_pretrained(self, path: str, who: str) -> None:
+        """Load the task's ``pretrained`` checkpoint; errors name ``pretrained`` and the file."""
+
+    @abc.abstractmethod
+    def forward(self, images: Float[Tensor, "b v 3 h w"]) -> BackboneFeatures:
+        """Patch-token features of the views."""
+
+    def export_encoder(self) -> MultiViewEncoder | None:
+        """The UniSplat encoder ``unisplat export`` takes out of a downstream checkpoint (None: not exportable)."""
+        return None
+
+
+class UniSplatBackbone(Backbone):
     """The UniSplat encoder (and decoder) as a feature extractor for downstream heads.
 
     Args:
@@ -67,6 +108,16 @@ class UniSplatBackbone(nn.Module):
         """Channel width of each returned layer."""
         enc, dec = self.model.encoder.embed_dim, self.model.decoder.embed_dim
         return [enc] * len(self.encoder_layers) + [dec] * len(self.decoder_layers)
+
+    @property
+    def config(self) -> dict[str, Any]:
+        return dict(self.model.config)
+
+    def read_layers(self) -> dict[str, list[int]]:
+        return {"encoder": list(self.encoder_layers), "decoder": list(self.decoder_layers)}
+
+    def export_encoder(self) -> MultiViewEncoder:
+        return self.model.encoder
 
     def parts(self) -> dict[str, nn.Module]:
         """The modules this backbone runs, by the names ``freeze`` uses."""
@@ -161,4 +212,4 @@ class UniSplatBackbone(nn.Module):
         return BackboneFeatures(layers, enc.grid_hw)
 
 
-__all__ = ["BackboneFeatures", "UniSplatBackbone"]
+__all__ = ["Backbone", "BackboneFeatures", "UniSplatBackbone"]

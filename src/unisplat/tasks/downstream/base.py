@@ -28,7 +28,7 @@ from torch import Tensor, nn
 
 from unisplat.export.encoder import CHECKPOINT_KEY, encoder_config
 from unisplat.metrics import semantic_reconstruction_table, write_results
-from unisplat.tasks.downstream.backbone import UniSplatBackbone
+from unisplat.tasks.downstream.backbone import Backbone
 from unisplat.tasks.eval_results import git_revision
 from unisplat.tasks.pretrain import warmup_cosine
 from unisplat.types import Batch
@@ -44,7 +44,8 @@ class DownstreamTask(L.LightningModule, abc.ABC):
 
     Args:
         backbone: the network and which of its layers the head reads
-            (``class_path: unisplat.tasks.downstream.UniSplatBackbone``).
+            (``class_path: unisplat.tasks.downstream.UniSplatBackbone``, or a comparison encoder such as
+            ``unisplat.tasks.downstream.timm_backbone.TimmBackbone``).
         head: the task head, built as ``head(backbone.out_dims)`` (``class_path`` + ``init_args`` in YAML).
         loss: ``(prediction, batch) -> (scalar, logs)`` (``class_path``).
         pretrained: a UniSplat pretraining checkpoint loaded into ``backbone.model`` when fitting starts (not when
@@ -65,7 +66,7 @@ class DownstreamTask(L.LightningModule, abc.ABC):
 
     def __init__(
         self,
-        backbone: UniSplatBackbone,
+        backbone: Backbone,
         head: Callable[[list[int]], nn.Module],
         loss: nn.Module,
         pretrained: str | None = None,
@@ -89,8 +90,8 @@ class DownstreamTask(L.LightningModule, abc.ABC):
                 f"{who}: need lr > 0, layer_decay in (0, 1], warmup_steps >= 0, min_lr_ratio in [0, 1]; got "
                 f"{lr}, {layer_decay}, {warmup_steps}, {min_lr_ratio}"
             )
-        if not isinstance(backbone, UniSplatBackbone):
-            raise TypeError(f"{who}: backbone must be a UniSplatBackbone, got {type(backbone).__name__}")
+        if not isinstance(backbone, Backbone):
+            raise TypeError(f"{who}: backbone must be a downstream Backbone, got {type(backbone).__name__}")
         with warnings.catch_warnings():  # the parts are dropped just below unless they are configs
             warnings.filterwarnings("ignore", message="Attribute '(backbone|loss)' is an instance of `nn.Module`")
             self.save_hyperparameters()
@@ -152,9 +153,9 @@ class DownstreamTask(L.LightningModule, abc.ABC):
         """How the numbers were made (results.json ``protocol``)."""
         return {
             "task": self.task_name,
+            "backbone": type(self.backbone).__name__,
             "freeze": self.hparams.freeze,
-            "encoder_layers": list(self.backbone.encoder_layers),
-            "decoder_layers": list(self.backbone.decoder_layers),
+            "layers": self.backbone.read_layers(),
             "head": type(self.head).__name__,
             "loss": type(self.loss).__name__,
             "views": "context views, unmasked",
@@ -212,7 +213,7 @@ class DownstreamTask(L.LightningModule, abc.ABC):
             out = self.trainer.log_dir or self.trainer.default_root_dir
         self.results_path = Path(out if out is not None else "downstream_results")
         if self._trainer is None or self.trainer.is_global_zero:
-            _, _ = write_results(self.results_path, self.results, self.results_markdown(self.results))
+            write_results(self.results_path, self.results, self.results_markdown(self.results))
             if self.print_results:
                 print(self.results_markdown(self.results), flush=True)
 
@@ -240,17 +241,17 @@ class DownstreamTask(L.LightningModule, abc.ABC):
             "git_revision": git_revision(),
             "protocol": self.protocol(),
             "data": data,
-            "model_config": dict(self.backbone.model.config),
+            "model_config": self.backbone.config,
             **scores,
         }
 
     def results_markdown(self, results: Mapping[str, Any]) -> str:
         p = results["protocol"]
         start = f"pretrained checkpoint {results['pretrained']}" if results["pretrained"] else "random initialisation"
+        layers = ", ".join(f"{part} blocks {ids}" for part, ids in p["layers"].items() if ids)
         notes = [
-            f"{p['task']}: {p['head']} on encoder layers {p['encoder_layers']}"
-            + (f" and decoder layers {p['decoder_layers']}" if p["decoder_layers"] else "")
-            + f", trained with {p['loss']}; frozen: {p['freeze']}; from {start}.",
+            f"{p['task']}: {p['head']} on {p['backbone']} ({layers}), trained with {p['loss']}; "
+            f"frozen: {p['freeze']}; from {start}.",
             f"Scored on the {p['views']}; checkpoint {results['checkpoint']} (git {results['git_revision'][:12]}).",
             *self.extra_notes(results),
         ]
@@ -294,11 +295,12 @@ class DownstreamTask(L.LightningModule, abc.ABC):
 
     # ---- checkpoints --------------------------------------------------------------------------------------
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Record the encoder's constructor arguments for ``unisplat export``."""
-        checkpoint[CHECKPOINT_KEY] = {
-            "config": encoder_config(self.backbone.model.encoder),
-            "prefix": "backbone.model.encoder.",
-        }
+        """Record the encoder's constructor arguments and weight prefix for ``unisplat export``."""
+        encoder = self.backbone.export_encoder()
+        if encoder is None:
+            return
+        prefix = next(name for name, module in self.named_modules() if module is encoder)
+        checkpoint[CHECKPOINT_KEY] = {"config": encoder_config(encoder), "prefix": f"{prefix}."}
 
     @classmethod
     def load_downstream(cls, checkpoint: str, map_location: str | torch.device = "cpu") -> "DownstreamTask":

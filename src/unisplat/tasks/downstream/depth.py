@@ -18,6 +18,7 @@ from unisplat.tasks.downstream.base import DownstreamTask
 from unisplat.types import Batch
 
 ALIGNMENTS = ("median", "none")
+ROW_NAMES = {"median": "median-aligned", "none": "unaligned"}
 
 
 class DepthTask(DownstreamTask):
@@ -41,7 +42,7 @@ class DepthTask(DownstreamTask):
     def table_rows(self, scores: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
         head = type(self.head).__name__
         return {
-            f"UniSplat + {head} ({align} alignment)": {"source": {"depth": scores["source"]["depth"][align]}}
+            f"UniSplat + {head} ({ROW_NAMES[align]})": {"source": {"depth": scores["source"]["depth"][align]}}
             for align in ALIGNMENTS
         }
 
