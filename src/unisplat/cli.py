@@ -22,7 +22,8 @@ Reconstruction:
 Data and tools:
   data synth    generate the built-in synthetic dataset      (unisplat data synth --help)
   data inspect  validate shards, print their schema, write a Rerun recording
-  list          the registered components (encoders, heads, renderers, losses, text encoders)
+  data teach    write a teacher's pseudo labels into a shard set (--report: agreement with the ground truth)
+  list          the registered components (encoders, heads, renderers, losses, text encoders, teachers)
   grid          run an ablation grid of configs               (unisplat grid --help)
   export        CKPT --out DIR: the encoder alone (safetensors) for unisplat.load_encoder
 

@@ -1,4 +1,4 @@
-"""A tiny string registry: short names for encoders, heads, renderers, losses and text encoders."""
+"""A tiny string registry: short names for encoders, heads, renderers, losses, text encoders and teachers."""
 
 from __future__ import annotations
 
@@ -58,8 +58,9 @@ HEADS = Registry("heads")
 RENDERERS = Registry("renderers")
 LOSSES = Registry("losses")
 TEXT_ENCODERS = Registry("text_encoders")
+TEACHERS = Registry("teachers")
 
-ALL_REGISTRIES = (ENCODERS, HEADS, RENDERERS, LOSSES, TEXT_ENCODERS)
+ALL_REGISTRIES = (ENCODERS, HEADS, RENDERERS, LOSSES, TEXT_ENCODERS, TEACHERS)
 
 # Modules whose import fills the registries (``unisplat list`` imports them).
 COMPONENT_MODULES = (
@@ -67,4 +68,5 @@ COMPONENT_MODULES = (
     "unisplat.models.unisplat",
     "unisplat.losses",
     "unisplat.models.text",
+    "unisplat.data.teachers",
 )

@@ -24,7 +24,8 @@ from unisplat.data.synthetic import (
 )
 from unisplat.data.synthetic.annotations import GRID_ORIGIN, GRID_SHAPE, VOXEL
 from unisplat.data.synthetic.cameras import sample_cameras
-from unisplat.data.synthetic.generate import semantic_features, trace
+from unisplat.data.synthetic.generate import trace
+from unisplat.data.teachers.oracle import semantic_features
 from unisplat.data.synthetic.raycast import Boxes, intersect_boxes
 from unisplat.data.synthetic.scene import sample_layout
 from unisplat.data.synthetic.textures import KINDS, albedo, material_table, sample_material

@@ -1,4 +1,4 @@
-"""``unisplat data synth`` and ``unisplat data inspect``."""
+"""``unisplat data synth``, ``unisplat data inspect`` and ``unisplat data teach``."""
 
 from __future__ import annotations
 
@@ -8,10 +8,11 @@ import sys
 import time
 from typing import Sequence
 
-USAGE = """usage: unisplat data {synth,inspect} [options]
+USAGE = """usage: unisplat data {synth,inspect,teach} [options]
 
   synth    generate the built-in synthetic dataset (train/val/test shard sets)
   inspect  validate shards, print counts/schema/resolution, optionally write a Rerun recording
+  teach    write a teacher's pseudo labels into a shard set (--report: its agreement with the ground truth)
 """
 
 
@@ -60,6 +61,10 @@ def main(argv: Sequence[str]) -> None:
         from unisplat.data.inspect import main as inspect_main
 
         inspect_main(rest)
+    elif command == "teach":
+        from unisplat.data.teachers.command import main as teach_main
+
+        teach_main(rest)
     else:
         print(f"unisplat data: unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
         raise SystemExit(2)

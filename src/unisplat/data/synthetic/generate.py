@@ -1,10 +1,8 @@
 """One synthetic scene clip as an in-memory sample dict (DESIGN §4.1–4.2).
 
-Ray casting gives exact RGB, camera-z depth and labels; the teacher fields are written as a real
-teacher would write them, from the ground truth: ``pose_enc`` = VGGT encoding of every view relative
-to view 0, ``points`` = unprojected (float16-stored) depth in view 0's camera frame, ``conf`` = 1, and
-``sem`` = the text embedding of each pixel's class name, area-averaged over 2 × 2 blocks to H/2 × W/2
-(so a block on a class boundary holds the mean of its pixels' embeddings; label-0 pixels count as zero).
+Ray casting gives exact RGB, camera-z depth and labels; the teacher fields come from the ``oracle``
+teacher (:mod:`unisplat.data.teachers.oracle`), written as a real teacher would write them: pose encoding
+and points relative to view 0, conf = 1, and text-embedding semantics at H/2 × W/2.
 """
 
 from __future__ import annotations
@@ -23,11 +21,12 @@ from unisplat.data.synthetic.cameras import sample_cameras
 from unisplat.data.synthetic.raycast import Boxes, Hits, cast_rays
 from unisplat.data.synthetic.scene import CLASS_ID, CLASSES, Layout, sample_layout
 from unisplat.data.synthetic.textures import albedo, lambertian, material_table
-from unisplat.geometry.camera import camera_rays, encode_pose, relative_viewmats, unproject
+from unisplat.data.teachers.base import merge_teacher_fields
+from unisplat.data.teachers.oracle import OracleTeacher, resolve_text_encoder
+from unisplat.geometry.camera import camera_rays
 
 GENERATOR_VERSION = "unisplat-synthetic-1"
 OVERLAP_RANGE = (0.05, 0.92)  # overlap parameters drawn per scene: measured overlaps span all three tags
-_CLASS_TABLES: dict[tuple[str, str], Tensor] = {}
 
 
 @contextlib.contextmanager
@@ -46,28 +45,6 @@ def _as_hw(res: int | Sequence[int]) -> tuple[int, int]:
     if h < 2 or w < 2 or h % 2 or w % 2:
         raise ValueError(f"synthetic: resolution must be even and >= 2 (semantics are at half size), got {res}")
     return int(h), int(w)
-
-
-def resolve_text_encoder(sem_encoder):
-    """A text encoder object from a ``TEXT_ENCODERS`` name, or the object itself after a duck-type check."""
-    if isinstance(sem_encoder, str):
-        from unisplat.models.text import build_text_encoder
-
-        return build_text_encoder(sem_encoder)
-    from unisplat.models.text import TextEncoder
-
-    if not isinstance(sem_encoder, TextEncoder):
-        raise TypeError(f"synthetic: sem_encoder must be a text encoder name or object, got {sem_encoder!r}")
-    return sem_encoder
-
-
-def class_embedding_table(encoder) -> Float[Tensor, "k c"]:
-    """[1 + len(CLASSES), C]: row 0 (ignore) is zero, row k is the embedding of CLASSES[k − 1]."""
-    key = (encoder.name, encoder.version)
-    if key not in _CLASS_TABLES:
-        emb = encoder.encode(list(CLASSES)).float()
-        _CLASS_TABLES[key] = torch.cat([torch.zeros(1, emb.shape[1]), emb])
-    return _CLASS_TABLES[key]
 
 
 def part_boxes(layout: Layout) -> tuple[Boxes, tuple[Boxes, Tensor], np.ndarray, np.ndarray, np.ndarray]:
@@ -140,28 +117,12 @@ def render_views(
     return rgb.reshape(v, h, w, 3), hits.t.reshape(v, h, w), label.reshape(v, h, w)
 
 
-def semantic_features(labels: Int[Tensor, "v h w"], table: Float[Tensor, "k c"]) -> Float[Tensor, "v c h2 w2"]:
-    """Per-pixel class-name embeddings (label 0 -> zero) area-averaged over 2 × 2 blocks."""
-    onehot = torch.nn.functional.one_hot(labels.long(), table.shape[0]).permute(0, 3, 1, 2).float()  # [v, k, h, w]
-    frac = torch.nn.functional.avg_pool2d(onehot, 2)  # [v, k, h/2, w/2]: class fractions per block
-    return torch.einsum("vkhw,kc->vchw", frac, table)
-
-
 def teacher_fields(depth16: np.ndarray, viewmats: Tensor, Ks: Tensor, labels: Tensor, encoder) -> dict:
-    """The oracle teacher: pose encoding and points relative to view 0, conf = 1, text-embedding semantics."""
-    v, h, w = depth16.shape
-    rel = relative_viewmats(viewmats.double())
-    pose_enc = encode_pose(rel, Ks.double(), (h, w)).float()
-    points = unproject(torch.from_numpy(depth16.astype(np.float32)), Ks, rel.float())  # view 0's camera frame
-    sem = semantic_features(labels, class_embedding_table(encoder))
-    return {
-        "pose_enc": pose_enc.numpy().astype(np.float32),
-        "points": points.numpy().astype(np.float16),
-        "conf": np.ones((v, h, w), dtype=np.float16),
-        "sem": sem.numpy().astype(np.float16),
-        "names": f"oracle+{encoder.name}",
-        "versions": f"{GENERATOR_VERSION}+{encoder.version}",
-    }
+    """The ``oracle`` teacher's fields (pose encoding and points relative to view 0, conf = 1, text-embedding
+    semantics), with its provenance strings; the generator is the ground truth's source."""
+    teacher = OracleTeacher(text_encoder=encoder, source=GENERATOR_VERSION)
+    fields = teacher(None, {"cams": viewmats, "K": Ks, "depth": depth16, "label": labels})
+    return merge_teacher_fields(None, fields, teacher.provenance())
 
 
 def _seed_tuple(seed: int | Sequence[int]) -> tuple[int, ...]:
