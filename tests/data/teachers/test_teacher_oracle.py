@@ -73,3 +73,10 @@ def test_merging_replaces_the_teachers_groups_and_keeps_the_others():
         merge_teacher_fields({**old, "names": "oracle"}, new, {"geometry": Provenance("vggt", "v")})
     with pytest.raises(ValueError, match="without '\\+'"):
         Provenance("a+b", "v")
+
+
+def test_the_oracle_gives_zero_confidence_where_the_depth_is_missing():
+    sample = generate_scene((5,), views=2, res=16)
+    sample["depth"][1, :3] = 0
+    fields = OracleTeacher(text_encoder="none")(None, sample)
+    assert (fields["conf"][1, :3] == 0).all() and (fields["conf"][1, 3:] == 1).all() and (fields["conf"][0] == 1).all()

@@ -1,7 +1,8 @@
 """The ``oracle`` teacher: pseudo labels from the ground truth, written exactly as a real teacher would write them.
 
 Geometry: ``pose_enc`` = the VGGT encoding of every ground-truth camera relative to view 0, ``points`` = the
-ground-truth depth (as stored, float16) unprojected into view 0's camera frame, ``conf`` = 1. Semantics:
+ground-truth depth (as stored, float16) unprojected into view 0's camera frame, ``conf`` = 1 (0 where the
+depth is missing: those points sit at the camera centre and must not be trusted). Semantics:
 each pixel's class name through a text encoder, area-averaged over 2 × 2 blocks to H/2 × W/2 (a block on a
 class boundary holds the mean of its pixels' embeddings; label-0 pixels count as zero). The synthetic
 generator calls this teacher for its teacher fields, so a synthetic set taught again by ``oracle`` is
@@ -64,7 +65,7 @@ def oracle_geometry(
     return {
         "pose_enc": pose_enc.numpy().astype(np.float32),
         "points": points.numpy().astype(np.float16),
-        "conf": np.ones((v, h, w), dtype=np.float16),
+        "conf": (depth16 > 0).astype(np.float16),  # 1, and 0 where the depth is missing (0 = invalid)
     }
 
 

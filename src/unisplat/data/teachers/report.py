@@ -22,7 +22,7 @@ import torch
 
 from unisplat.data.schema import SampleError
 from unisplat.data.shards import iter_shard, read_index
-from unisplat.data.teachers.base import Teacher
+from unisplat.data.teachers.base import Teacher, index_record
 from unisplat.data.teachers.teach import clip_images, iter_batches
 from unisplat.files import write_text_atomic
 from unisplat.geometry.camera import decode_pose, transform_points
@@ -119,7 +119,7 @@ def agreement_report(
             bar.update(len(chunk))
     bar.close()
     out = report.compute()
-    out["teacher"] = teacher.provenance()["geometry"].__dict__ if teacher is not None else index.get("teachers")
+    out["teacher"] = index_record(teacher.provenance()) if teacher is not None else index.get("teachers")
     out["set"] = str(in_dir)
     return out
 
