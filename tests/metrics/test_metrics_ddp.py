@@ -10,6 +10,8 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
+from metrics.embodiedscan_cases import evaluate_share
+
 from unisplat.metrics import DepthMetric, NVSMetrics, PoseAUC, SegmentationMetric
 
 # rank 0 scores samples 0..2; rank 1 scores sample 3 plus a padded repeat of it flagged invalid
@@ -34,7 +36,7 @@ def _data() -> dict[str, torch.Tensor]:
     }
 
 
-def _evaluate(ids: list[int], valid: list[bool], pose_samples: bool) -> dict[str, object]:
+def _evaluate(ids: list[int], valid: list[bool], pose_samples: bool, rank: int | None = None) -> dict[str, object]:
     d = {k: v[ids] for k, v in _data().items()}
     valid_t = torch.tensor(valid)
     metrics = {"nvs": NVSMetrics(use_lpips=False), "seg": SegmentationMetric(), "depth": DepthMetric(),
@@ -48,7 +50,9 @@ def _evaluate(ids: list[int], valid: list[bool], pose_samples: bool) -> dict[str
     metrics["pose_empty"].update(d["err_R"], d["err_t"], tags=tags, valid=valid_t & pose_samples)
     if pose_samples:
         metrics["pose_idle"].update(d["err_R"], d["err_t"], tags=tags, valid=valid_t)
-    return {name: metric.compute() for name, metric in metrics.items()}
+    out = {name: metric.compute() for name, metric in metrics.items()}
+    out["embodiedscan"] = evaluate_share(rank)  # detection AP/AR, occupancy IoU, grounding accuracy
+    return out
 
 
 def _worker(rank: int, world_size: int, port: int, out_dir: str) -> None:
@@ -59,7 +63,7 @@ def _worker(rank: int, world_size: int, port: int, out_dir: str) -> None:
     )
     try:
         ids, valid = SHARDS[rank]
-        torch.save(_evaluate(ids, valid, pose_samples=rank == 0), Path(out_dir) / f"rank{rank}.pt")
+        torch.save(_evaluate(ids, valid, pose_samples=rank == 0, rank=rank), Path(out_dir) / f"rank{rank}.pt")
     finally:
         dist.destroy_process_group()
 
@@ -79,6 +83,8 @@ def _assert_close(a: object, b: object, path: str = "") -> None:
         assert a == pytest.approx(b, nan_ok=True), path
     elif isinstance(a, torch.Tensor):
         assert torch.allclose(a.double(), torch.as_tensor(b).double(), equal_nan=True), path
+    elif isinstance(a, float):
+        assert a == pytest.approx(b, nan_ok=True, rel=1e-12, abs=1e-12), path
     else:
         assert a == b, path
 
@@ -98,3 +104,5 @@ def test_metric_state_syncs_across_two_gloo_processes(tmp_path):
         _assert_close(result, single)
     assert single["pose"]["overall"]["count"] == 4 and single["pose_idle"]["overall"]["count"] == 3
     assert single["pose"]["medium"]["count"] == 1  # rank 1's only sample
+    es = single["embodiedscan"]
+    assert es["det_idle"] == es["det"] and es["det"]["mAP_0.25"] > 0 and es["ground"]["overall"]["count"] == 3

@@ -1,7 +1,11 @@
 """Evaluation metrics (DESIGN §7): functional cores and torchmetrics stateful classes that sync under DDP."""
 
+from unisplat.metrics.box_iou import box3d_iou
 from unisplat.metrics.depth import DepthMetric, depth_metrics
+from unisplat.metrics.det3d import Detection3DMetric, average_precision, detection_scores, match_detections
+from unisplat.metrics.grounding import GroundingMetric, grounding_hits, is_view_dependent, prompt_groups
 from unisplat.metrics.nvs import NVSMetrics, psnr, ssim
+from unisplat.metrics.occupancy import OccupancyMetric, occupancy_grid, occupancy_scores, update_occupancy_counts
 from unisplat.metrics.perceptual import build_lpips, lpips_available, lpips_distance, vgg_weights_path
 from unisplat.metrics.pose import PoseAUC, pose_auc, pose_errors, relative_pose, relative_pose_errors
 from unisplat.metrics.results import (
@@ -22,18 +26,30 @@ from unisplat.metrics.segmentation import (
 __all__ = [
     "OVSS_CLASSES",
     "DepthMetric",
+    "Detection3DMetric",
+    "GroundingMetric",
     "NVSMetrics",
+    "OccupancyMetric",
     "PoseAUC",
     "SegmentationMetric",
+    "average_precision",
+    "box3d_iou",
     "build_lpips",
     "depth_metrics",
+    "detection_scores",
+    "grounding_hits",
+    "is_view_dependent",
     "lpips_available",
     "lpips_distance",
+    "match_detections",
+    "occupancy_grid",
+    "occupancy_scores",
     "nvs_overlap_table",
     "ovss_predict",
     "pose_auc",
     "pose_auc_table",
     "pose_errors",
+    "prompt_groups",
     "psnr",
     "relative_pose",
     "relative_pose_errors",
@@ -42,6 +58,7 @@ __all__ = [
     "ssim",
     "to_jsonable",
     "update_confusion",
+    "update_occupancy_counts",
     "vgg_weights_path",
     "write_results",
 ]

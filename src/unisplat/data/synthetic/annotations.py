@@ -76,10 +76,13 @@ def _name(cls: int) -> str:
 def referring_expressions(
     layout: Layout, view0_w2c: np.ndarray, rng: np.random.Generator, max_prompts: int = 8
 ) -> list[dict]:
-    """Template grounding prompts ``{"text", "target", "distractors"}`` that single out exactly one box.
+    """Template grounding prompts ``{"text", "target", "distractors", "anchors"}`` that single out one box.
 
-    ``target`` indexes :func:`object_boxes`; ``distractors`` counts the other objects of the target's
-    class. "left"/"right" are as seen from view 0's camera. Anchors are objects whose class is unique.
+    EmbodiedScan's conventions: ``target`` indexes :func:`object_boxes`; ``distractors`` counts the other
+    objects of the target's class (its ``distractor_ids``; more than 3 = Hard, 0 = Unique); ``anchors``
+    lists the boxes the text refers to besides the target (objects whose class is unique in the room).
+    "left"/"right" are as seen from view 0's camera, and exactly those prompts contain one of
+    EmbodiedScan's view-dependent words (``metrics.grounding.is_view_dependent``).
     """
     boxes = object_boxes(layout)
     if len(boxes) == 0:
@@ -92,8 +95,9 @@ def referring_expressions(
     anchors = [i for i in range(len(boxes)) if counts[cls[i]] == 1]
     prompts: list[dict] = []
 
-    def add(text: str, target: int) -> None:
-        prompts.append({"text": text, "target": int(target), "distractors": counts[cls[target]] - 1})
+    def add(text: str, target: int, anchor: int | None = None) -> None:
+        anchors = [] if anchor is None else [int(anchor)]
+        prompts.append({"text": text, "target": int(target), "distractors": counts[cls[target]] - 1, "anchors": anchors})
 
     for c, n in sorted(counts.items()):
         members = np.flatnonzero(cls == c)
@@ -105,14 +109,14 @@ def referring_expressions(
         add(f"the smallest {name}", members[np.argmin(volume[members])])
         for a in anchors:
             dist = np.linalg.norm(centres[members] - centres[a], axis=1)
-            add(f"the {name} closest to the {_name(cls[a])}", members[np.argmin(dist)])
-            add(f"the {name} farthest from the {_name(cls[a])}", members[np.argmax(dist)])
+            add(f"the {name} closest to the {_name(cls[a])}", members[np.argmin(dist)], a)
+            add(f"the {name} farthest from the {_name(cls[a])}", members[np.argmax(dist)], a)
             left = members[cam_x[members] < cam_x[a]]
             right = members[cam_x[members] > cam_x[a]]
             if len(left) == 1:
-                add(f"the {name} left of the {_name(cls[a])}", left[0])
+                add(f"the {name} left of the {_name(cls[a])}", left[0], a)
             if len(right) == 1:
-                add(f"the {name} right of the {_name(cls[a])}", right[0])
+                add(f"the {name} right of the {_name(cls[a])}", right[0], a)
     unique = {p["text"]: p for p in prompts}
     prompts = list(unique.values())
     if len(prompts) > max_prompts:
