@@ -58,6 +58,16 @@ def make_cli(argv: Sequence[str], run: bool = True):
         importlib.import_module(name)
 
     class UniSplatCLI(LightningCLI):
+        def _parse_ckpt_path(self) -> None:
+            _check_ckpt_path(self.config)
+
+        def instantiate_trainer(self, **kwargs):
+            from unisplat.checkpoint_io import install_safe_checkpoint_io
+
+            trainer = super().instantiate_trainer(**kwargs)
+            install_safe_checkpoint_io(trainer)  # --ckpt_path loads without running code; atomic last.ckpt
+            return trainer
+
         def after_fit(self) -> None:
             _print_fit_summary(self.trainer, self.config)
 
@@ -71,6 +81,27 @@ def make_cli(argv: Sequence[str], run: bool = True):
         run=run,
         auto_configure_optimizers=False,
     )
+
+
+def _check_ckpt_path(config) -> None:
+    """``--ckpt_path``: refuse a checkpoint that would run code before anything is built (unless trusted).
+
+    Replaces LightningCLI's step that merges the checkpoint's hyper-parameters into the configuration: the
+    tasks' saved hyper-parameters are not all constructor arguments (PretrainTask keeps the network as
+    ``model_config``), so that merge broke every resume. A resume is the same command plus ``--ckpt_path``.
+    """
+    from pathlib import Path
+
+    from unisplat.checkpoint_io import TRUST_HINT
+    from unisplat.safeload import check_torch_file
+
+    subcommand = config.get("subcommand")
+    if not subcommand:
+        return
+    ckpt_path = config[subcommand].get("ckpt_path")
+    trusted = config[subcommand].get("weights_only") is False
+    if ckpt_path and Path(ckpt_path).is_file() and not trusted:
+        check_torch_file(ckpt_path, trust_hint=TRUST_HINT)
 
 
 def _print_fit_summary(trainer, config) -> None:

@@ -24,6 +24,7 @@ from unisplat.models.attention import (
     patch_grid_hw,
 )
 from unisplat.registry import ENCODERS
+from unisplat.safeload import load_state_dict
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -198,12 +199,7 @@ class MultiViewEncoder(nn.Module):
 def _read_state_dict(path: str) -> dict[str, Tensor]:
     if not os.path.isfile(path):
         raise FileNotFoundError(f"load_pretrained_vit: no checkpoint file at {path!r}")
-    obj = torch.load(path, map_location="cpu", weights_only=True)
-    for key in ("state_dict", "model", "module"):
-        if isinstance(obj, dict) and key in obj and isinstance(obj[key], dict):
-            obj = obj[key]
-    if not isinstance(obj, dict):
-        raise ValueError(f"load_pretrained_vit: {path!r} does not hold a state dict")
+    obj = load_state_dict(path)  # .safetensors, or torch.load(weights_only=True); unwraps state_dict/model/module
     out = {}
     for k, t in obj.items():
         for prefix in ("module.", "encoder.", "backbone."):

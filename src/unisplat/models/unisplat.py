@@ -37,6 +37,7 @@ from unisplat.models.masking import (
 from unisplat.models.heads.view_flow import ViewFlowTokens
 from unisplat.registry import ENCODERS
 from unisplat.render import SplatRenderer
+from unisplat.safeload import load_torch_file
 from unisplat.types import Cameras, Gaussians, ModelOutput, RenderOutput
 
 VIEW_CHANNELS = ("rgb", "depth", "sem", "sem_expanded")
@@ -326,15 +327,23 @@ def _plain(obj: Any) -> Any:
     return obj
 
 
-def load_unisplat(checkpoint: str, map_location: str | torch.device = "cpu") -> UniSplat:
+def load_unisplat(
+    checkpoint: str,
+    map_location: str | torch.device = "cpu",
+    *,
+    trust: bool = False,
+    trust_hint: str = "pass trust=True to load_unisplat",
+) -> UniSplat:
     """Rebuild a :class:`UniSplat` from a Lightning checkpoint of :class:`~unisplat.tasks.PretrainTask`.
 
     The checkpoint's hyper-parameters hold ``model_config`` (the network's constructor arguments); the
-    weights are those under ``model.`` in its state dict.
+    weights are those under ``model.`` in its state dict. The file is read without running code from it
+    (:func:`unisplat.safeload.load_torch_file`); ``trust=True`` (the user's explicit word, named by
+    ``trust_hint`` in the refusal) allows full unpickling of a checkpoint that needs it.
     """
     if not os.path.isfile(checkpoint):
         raise FileNotFoundError(f"load_unisplat: no checkpoint file at {checkpoint!r}")
-    ckpt = torch.load(checkpoint, map_location=map_location, weights_only=False)
+    ckpt = load_torch_file(checkpoint, map_location, trust=trust, trust_hint=trust_hint)
     config = ckpt.get("hyper_parameters", {}).get("model_config")
     if config is None:
         raise KeyError(

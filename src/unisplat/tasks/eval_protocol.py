@@ -76,6 +76,8 @@ class EvalProtocolTask(L.LightningModule):
         record_scenes: scenes in the recording (the first ones).
         timing_warmup: run one untimed forward pass before the first timed one.
         print_results: print the Markdown tables when the run ends.
+        trust_checkpoint: the checkpoint is trusted: load it even if it needs unpickling that can run code
+            (by default such a checkpoint is refused; keep it False for files from others).
     """
 
     def __init__(
@@ -100,6 +102,7 @@ class EvalProtocolTask(L.LightningModule):
         record_scenes: int = 8,
         timing_warmup: bool = True,
         print_results: bool = True,
+        trust_checkpoint: bool = False,
     ) -> None:
         super().__init__()
         if target_scale not in ("baseline", "depth") or depth_align not in ("median", "none"):
@@ -125,7 +128,10 @@ class EvalProtocolTask(L.LightningModule):
     def setup(self, stage: str) -> None:
         """Rebuild the model from the checkpoint, embed the prompts, build the metrics, resolve the results dir."""
         if self.model is None:
-            self.model = load_unisplat(self.hparams.checkpoint, map_location="cpu").eval().requires_grad_(False)
+            self.model = load_unisplat(
+                self.hparams.checkpoint, "cpu", trust=self.hparams.trust_checkpoint,
+                trust_hint="rerun with --model.init_args.trust_checkpoint=true",
+            ).eval().requires_grad_(False)  # fmt: skip
         self.register_buffer("text_embeddings", self._prompt_embeddings(), persistent=False)
         if self.scores is None:
             self.scores = ProtocolScores(self.classes, self.hparams.depth_align, shared_lpips(self.hparams.use_lpips))
