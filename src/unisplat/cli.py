@@ -59,7 +59,7 @@ def make_cli(argv: Sequence[str], run: bool = True):
 
     class UniSplatCLI(LightningCLI):
         def _parse_ckpt_path(self) -> None:
-            _check_ckpt_path(self.config)
+            _check_ckpt_path(self)
 
         def instantiate_trainer(self, **kwargs):
             from unisplat.checkpoint_io import install_safe_checkpoint_io
@@ -83,25 +83,40 @@ def make_cli(argv: Sequence[str], run: bool = True):
     )
 
 
-def _check_ckpt_path(config) -> None:
-    """``--ckpt_path``: refuse a checkpoint that would run code before anything is built (unless trusted).
+def _check_ckpt_path(cli) -> None:
+    """``--ckpt_path``: refuse a checkpoint that would run code before anything is built (unless trusted), then
+    merge its saved hyper-parameters into the configuration as LightningCLI does, when they are the task's
+    constructor arguments (``_class_path`` saved with them, as the downstream tasks do).
 
-    Replaces LightningCLI's step that merges the checkpoint's hyper-parameters into the configuration: the
-    tasks' saved hyper-parameters are not all constructor arguments (PretrainTask keeps the network as
-    ``model_config``), so that merge broke every resume. A resume is the same command plus ``--ckpt_path``.
+    PretrainTask saves the network as ``model_config``, not as constructor arguments; merging those broke every
+    ``unisplat fit --ckpt_path``. Its resume is the same command plus ``--ckpt_path``: the configuration given
+    on the command line is the run's.
     """
     from pathlib import Path
 
     from unisplat.checkpoint_io import TRUST_HINT
-    from unisplat.safeload import check_torch_file
+    from unisplat.safeload import check_torch_file, load_torch_file
 
+    config = cli.config
     subcommand = config.get("subcommand")
     if not subcommand:
         return
     ckpt_path = config[subcommand].get("ckpt_path")
+    if not ckpt_path or not Path(ckpt_path).is_file():
+        return
     trusted = config[subcommand].get("weights_only") is False
-    if ckpt_path and Path(ckpt_path).is_file() and not trusted:
+    if not trusted:
         check_torch_file(ckpt_path, trust_hint=TRUST_HINT)
+    hparams = load_torch_file(ckpt_path, trust=trusted, trust_hint=TRUST_HINT).get("hyper_parameters") or {}
+    hparams = {k: v for k, v in hparams.items() if k != "_instantiator"}
+    if "_class_path" not in hparams:
+        return
+    hparams = {"class_path": hparams.pop("_class_path"), "dict_kwargs": hparams}
+    try:
+        cli.config = cli.parser.parse_object({subcommand: {"model": hparams}}, config)
+    except SystemExit:
+        sys.stderr.write(f"Parsing the hyper-parameters of --ckpt_path {ckpt_path} failed\n")
+        raise
 
 
 def _print_fit_summary(trainer, config) -> None:
