@@ -7,8 +7,7 @@ and points relative to view 0, conf = 1, and text-embedding semantics at H/2 × 
 
 from __future__ import annotations
 
-import contextlib
-from typing import Iterator, Sequence
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -21,23 +20,13 @@ from unisplat.data.synthetic.cameras import sample_cameras
 from unisplat.data.synthetic.raycast import Boxes, Hits, cast_rays
 from unisplat.data.synthetic.scene import CLASS_ID, CLASSES, Layout, sample_layout
 from unisplat.data.synthetic.textures import albedo, lambertian, material_table
+from unisplat.data.threads import single_thread
 from unisplat.data.teachers.base import merge_teacher_fields
 from unisplat.data.teachers.oracle import OracleTeacher, resolve_text_encoder
 from unisplat.geometry.camera import camera_rays
 
 GENERATOR_VERSION = "unisplat-synthetic-1"
 OVERLAP_RANGE = (0.05, 0.92)  # overlap parameters drawn per scene: measured overlaps span all three tags
-
-
-@contextlib.contextmanager
-def single_thread() -> Iterator[None]:
-    """Run torch on one intra-op thread (generation works on small tensors; extra threads only contend)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 def _as_hw(res: int | Sequence[int]) -> tuple[int, int]:

@@ -21,6 +21,7 @@ from torch import Tensor
 
 from unisplat.data.schema import CLASSES
 from unisplat.data.teachers.base import Provenance, Teacher
+from unisplat.data.threads import single_thread
 from unisplat.geometry.camera import encode_pose, relative_viewmats, unproject
 from unisplat.registry import TEACHERS
 
@@ -110,11 +111,12 @@ class OracleTeacher(Teacher):
         viewmats = torch.as_tensor(ground_truth["cams"], dtype=torch.float32)
         Ks = torch.as_tensor(ground_truth["K"], dtype=torch.float32)
         depth16 = np.asarray(ground_truth["depth"], dtype=np.float16)
-        out = oracle_geometry(depth16, viewmats, Ks)
-        if self.encoder is not None:
-            labels = torch.as_tensor(np.asarray(ground_truth["label"]))
-            table = class_embedding_table(self.encoder, self.classes)
-            out["sem"] = semantic_features(labels, table).numpy().astype(np.float16)
+        with single_thread():  # small tensors: extra threads only contend
+            out = oracle_geometry(depth16, viewmats, Ks)
+            if self.encoder is not None:
+                labels = torch.as_tensor(np.asarray(ground_truth["label"]))
+                table = class_embedding_table(self.encoder, self.classes)
+                out["sem"] = semantic_features(labels, table).numpy().astype(np.float16)
         return out
 
 
