@@ -14,6 +14,7 @@ from teacher_scenes import perfect_vggt_outputs, room
 from unisplat.data.synthetic.generate import render_views, single_thread
 from unisplat.data.teachers import TEACHERS, VGGTTeacher
 from unisplat.data.teachers.vggt import VGGT_HINT, load_state_dict
+from unisplat.safeload import UnsafeFileError
 from unisplat.data.teachers.vggt_convert import preprocess_images, vggt_frame, vggt_to_shard_fields
 
 HAS_VGGT = importlib.util.find_spec("vggt") is not None
@@ -67,7 +68,7 @@ def test_the_vggt_teacher_refuses_a_batch_of_mixed_shapes():
         teacher.teach_batch([torch.zeros(2, 3, 32, 48), torch.zeros(3, 3, 32, 48)], [{}, {}])
 
 
-def test_weights_load_without_running_code(tmp_path):
+def test_weights_load_without_running_code(tmp_path, capsys):
     state = {"a.weight": torch.arange(6.0).reshape(2, 3), "b.bias": torch.ones(2)}
     torch.save(state, tmp_path / "plain.pt")
     torch.save({"model": state, "epoch": 3}, tmp_path / "training.pt")
@@ -83,8 +84,9 @@ def test_weights_load_without_running_code(tmp_path):
             return (print, ("this must never run",))
 
     (tmp_path / "evil.pt").write_bytes(pickle.dumps({"x": Payload()}))
-    with pytest.raises(ValueError, match=r"evil\.pt: not loadable as weights with torch.load\(weights_only=True\)"):
+    with pytest.raises(UnsafeFileError, match=r"evil\.pt"):
         load_state_dict(tmp_path / "evil.pt")
+    assert "must never run" not in capsys.readouterr().out
     torch.save([1, 2], tmp_path / "list.pt")
     with pytest.raises(ValueError, match=r"list\.pt: expected a state dict"):
         load_state_dict(tmp_path / "list.pt")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import inspect
 import logging
+import pickle
 import sys
 import time
 from typing import Any, Sequence
@@ -57,7 +58,8 @@ def main(argv: Sequence[str]) -> None:
     args = build_parser().parse_args(list(argv))
     try:
         run(args)
-    except (ImportError, OSError, ValueError, RuntimeError, KeyError) as err:  # SampleError is a ValueError
+    except (ImportError, OSError, ValueError, RuntimeError, KeyError, pickle.UnpicklingError) as err:
+        # SampleError is a ValueError; safeload's UnsafeFileError an UnpicklingError
         message = err.args[0] if isinstance(err, KeyError) and err.args else err
         raise SystemExit(f"unisplat data teach: {message}") from err
 

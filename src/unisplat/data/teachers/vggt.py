@@ -1,9 +1,9 @@
 """The ``vggt`` teacher: the official VGGT model (paper §3.5's geometry teacher) with weights from a local file.
 
 The model comes from the ``vggt`` package of VGGT's repository (not on the package index: an optional
-import). Weights load without running code: ``.safetensors`` through safetensors, anything else through
-``torch.load(weights_only=True)`` (a plain state dict, or one under a ``"model"`` key as VGGT's training
-checkpoints hold it). Clips are preprocessed as VGGT's ``load_and_preprocess_images`` does, run through the
+import). Weights load without running code through :mod:`unisplat.safeload`: ``.safetensors`` directly,
+anything else with ``torch.load(weights_only=True)`` (a plain state dict, or one under a ``"model"`` key as
+VGGT's training checkpoints hold it). Clips are preprocessed as VGGT's ``load_and_preprocess_images`` does, run through the
 model in batches (bf16 autocast on a GPU that supports it, else fp16; fp32 on the CPU) and converted by
 :func:`~unisplat.data.teachers.vggt_convert.vggt_to_shard_fields`. The point and track heads are dropped
 after loading: the points come from depth and cameras.
@@ -46,27 +46,14 @@ def import_vggt_class() -> type:
 
 
 def load_state_dict(path: str | Path) -> dict[str, Tensor]:
-    """A state dict from ``path`` without running code (safetensors, or torch.load with weights_only=True)."""
+    """VGGT weights from ``path`` without running code (:func:`unisplat.safeload.load_state_dict`)."""
+    from unisplat.safeload import load_state_dict as safe_load_state_dict
+
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"teacher 'vggt': weights file {path} not found (weights are never downloaded; "
                                 f"pass a local file with --weights)")
-    if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
-        state = load_file(str(path))
-    else:
-        try:
-            state = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as err:  # unpickling errors come in several types
-            raise ValueError(f"{path}: not loadable as weights with torch.load(weights_only=True) "
-                             f"({type(err).__name__}: {err})") from err
-    if isinstance(state, dict) and isinstance(state.get("model"), dict):
-        state = state["model"]
-    if not isinstance(state, dict) or not state or not all(isinstance(v, Tensor) for v in state.values()):
-        raise ValueError(f"{path}: expected a state dict {{name: tensor}} (or one under 'model'), got "
-                         f"{type(state).__name__}")
-    return state
+    return safe_load_state_dict(path)
 
 
 def file_digest(path: str | Path, chars: int = 16) -> str:
