@@ -26,6 +26,7 @@ import os
 import statistics
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +45,7 @@ def build_network(config: Path) -> UniSplat:
     """The ``UniSplat`` of a pretraining YAML, as LightningCLI instantiates it (random weights, CPU trainer)."""
     from unisplat.cli import make_cli
 
+    warnings.filterwarnings("ignore", message="LightningCLI's args parameter")  # the bench's own argv is not for it
     args = ["--config", str(config), "--trainer.logger=false", "--trainer.callbacks=[]", "--trainer.accelerator=cpu",
             "--trainer.devices=1", "--trainer.strategy=auto", "--trainer.precision=32-true", "--trainer.num_nodes=1"]  # fmt: skip
     return make_cli(args, run=False).model.model
@@ -85,8 +87,11 @@ def timed(fn, device: torch.device):
     return out, time.perf_counter() - start
 
 
-def bench(name: str, config: Path, work: Path, views: int, photo_size, repeats: int, device: torch.device) -> dict:
+def bench(
+    name: str, config: Path, work: Path, views: int, photo_size, repeats: int, device: torch.device, threads: int
+) -> dict:
     ckpt, params = save_random_checkpoint(config, work / f"{name}.ckpt")
+    torch.set_num_threads(threads)
     photos = write_photos(work / f"{name}_photos", views, photo_size)
     phases: dict[str, list[float]] = {"load": [], "preprocess": [], "forward": [], "export": [], "bare": []}
     for run in range(repeats + 1):  # run 0 warms up
@@ -132,17 +137,16 @@ def main(argv: list[str] | None = None) -> str:
     p.add_argument("--photo-size", type=int, nargs=2, default=(1600, 1200), metavar=("W", "H"))
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--device", default="cpu")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's at start)")
     p.add_argument("--out", default=None, help="also write the table to this Markdown file")
     args = p.parse_args(argv)
     device = torch.device(args.device)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    threads = args.threads or torch.get_num_threads()  # building a Trainer may change it: re-applied per model
     before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
-        rows = [bench(m, CONFIGS[m], Path(tmp), args.views, tuple(args.photo_size), args.repeats, device)
+        rows = [bench(m, CONFIGS[m], Path(tmp), args.views, tuple(args.photo_size), args.repeats, device, threads)
                 for m in args.models]  # fmt: skip
-    table = format_table(rows, args, str(device), torch.get_num_threads(), (before, os.getloadavg()[0]))
+    table = format_table(rows, args, str(device), threads, (before, os.getloadavg()[0]))
     print(table, flush=True)
     if args.out:
         write_text_atomic(args.out, table)

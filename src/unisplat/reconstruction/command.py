@@ -24,7 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"use at most K images, picked evenly from first to last (default {DEFAULT_VIEWS}; the paper trains on 2-8)",
     )  # fmt: skip
     p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ... (default cpu)")
-    p.add_argument("--query", nargs="+", default=[], metavar="TEXT", help="texts scored per Gaussian and per pixel")
+    p.add_argument("--query", nargs="+", default=[], metavar="TEXT", help="texts scored per Gaussian and per pixel (quote multi-word texts; give --query after the images)")
     p.add_argument("--sh-degree", type=int, default=3, choices=(0, 1, 2, 3),
                    help="SH degree of the .ply (higher bands are zeros; 0 omits them; default 3 as the original loader)")  # fmt: skip
     p.add_argument("--gaussians", default="app", choices=("app", "sem", "anchor", "geo"),
