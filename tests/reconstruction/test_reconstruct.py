@@ -58,7 +58,15 @@ def scene(tmp_path_factory):
     return model, rec, out, photos
 
 
-def test_the_ply_is_the_models_gaussians_and_renders_as_the_model_does(scene):
+@pytest.fixture(scope="module")
+def network_output(scene):
+    """The network's own forward pass on the prepared views (eval mode: the same pass reconstruct ran)."""
+    model, rec, _, _ = scene
+    with torch.no_grad():
+        return model.network(rec.inputs.images[None])
+
+
+def test_the_ply_is_the_models_gaussians_and_renders_as_the_model_does(scene, network_output):
     model, rec, out, _ = scene
     fields = read_ply_fields(out / "gaussians.ply")
     stored = gaussians_to_ply_fields(rec.gaussians)
@@ -66,15 +74,16 @@ def test_the_ply_is_the_models_gaussians_and_renders_as_the_model_does(scene):
     for name in stored:  # the stored parameters come back bit-exactly
         np.testing.assert_array_equal(fields[name], stored[name], err_msg=name)
     back = read_gaussians_ply(out / "gaussians.ply")
-    g = rec.gaussians
-    assert back.means.shape == g.means.shape == (1, 3 * 16 * 2 * 2, 3)  # v · N_g · K_s · K_a (G_app)
+    g = network_output.g_app  # the model's own G_app
+    assert back.means.shape == g.means.shape == rec.gaussians.means.shape
     q = g.quats / g.quats.norm(dim=-1, keepdim=True)
     for name, a, b in [("means", back.means, g.means), ("quats", back.quats, q), ("scales", back.scales, g.scales),
                        ("opacities", back.opacities, g.opacities), ("rgb", back.features["rgb"], g.features["rgb"])]:  # fmt: skip
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6, msg=name)
-    again = render(back, rec.cameras, channels=("rgb",), mode="RGB+ED")
-    torch.testing.assert_close(again.features["rgb"][0], rec.render_rgb, rtol=0, atol=1e-5)
-    torch.testing.assert_close(again.depth[0, :, 0], rec.depth, rtol=1e-5, atol=1e-5)
+    again = render(back, network_output.cameras_final, channels=("rgb",), mode="RGB+ED")
+    torch.testing.assert_close(again.features["rgb"], network_output.render_rgb, rtol=0, atol=1e-5)
+    torch.testing.assert_close(again.depth, network_output.render_depth, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(rec.render_rgb, network_output.render_rgb[0], rtol=0, atol=0)
 
 
 def test_colmap_and_nerfstudio_cameras_are_the_predicted_ones_at_the_photos_resolution(scene):
@@ -130,15 +139,17 @@ def test_depth_semantics_queries_and_recording_are_written(scene):
     assert "world/gaussians_app" in entities and "world/cameras/1/relevance_floor" in entities
 
 
-def test_other_gaussian_sets_and_sh_degree_zero(scene, tmp_path):
+def test_other_gaussian_sets_and_sh_degree_zero(scene, network_output, tmp_path):
     model, rec, out, photos = scene
     geo = model.reconstruct(photos, gaussians="geo")
-    assert geo.gaussians.means.shape[1] == 3 * 16 and geo.gaussian_semantics is None
+    torch.testing.assert_close(geo.gaussians.means, network_output.g_geo.means, rtol=0, atol=0)
+    assert geo.gaussian_semantics is None
     paths = geo.save(tmp_path / "geo", sh_degree=0, recording=False)
     assert "semantics" not in paths and not (tmp_path / "geo" / "recording.rrd").exists()
     assert not any(k.startswith("f_rest") for k in read_ply_fields(paths["gaussians"]))
     anchor = model.reconstruct(photos, gaussians="anchor")
-    assert anchor.gaussians.means.shape[1] == 3 * 16 and anchor.gaussian_semantics is not None
+    torch.testing.assert_close(anchor.gaussians.means, network_output.g_anchor.means, rtol=0, atol=0)
+    assert anchor.gaussian_semantics is not None
     with pytest.raises(ValueError, match="gaussians must be one of"):
         model.reconstruct(photos, gaussians="all")
 
@@ -191,7 +202,7 @@ def test_reconstruct_help_answers_without_importing_torch():
 
 
 def test_unisplat_predict_writes_every_clip_of_a_shard_set_under_its_key(tmp_path):
-    """The real predict config through the CLI, on a 3-scene synthetic test split at 48² (model at 32²)."""
+    """The real predict config through the CLI, on a 3-scene synthetic test split at 48² (the tiny model: 32²)."""
     from unisplat.cli import make_cli
     from unisplat.data.shards import read_index
     from unisplat.data.synthetic import ensure_synthetic
@@ -203,6 +214,9 @@ def test_unisplat_predict_writes_every_clip_of_a_shard_set_under_its_key(tmp_pat
     make_cli(["predict", "--config", str(config), f"--model.checkpoint={ckpt}", f"--model.output_dir={out}",
               "--model.recording=false", f"--data.root={root}", "--data.synthetic=null", "--data.eval_batch_size=2",
               f"--trainer.default_root_dir={tmp_path}"])  # fmt: skip
+    model = unisplat.load_model(ckpt)
+    with torch.no_grad():  # G_app of a 2-view clip
+        per_clip = model.network(torch.zeros(1, 2, 3, *model.image_size)).g_app.means.shape[1]
     keys = sorted(p.name for p in out.iterdir())
     assert len(keys) == read_index(root / "test")["samples"] == 3
     index = json.loads((root / "test" / "evaluation_index.json").read_text())
@@ -214,8 +228,8 @@ def test_unisplat_predict_writes_every_clip_of_a_shard_set_under_its_key(tmp_pat
         for name in names:
             assert colmap_camera(colmap, name)[2] == (48, 48)  # cameras at the shards' resolution
             assert Image.open(clip / "images" / name).size == (48, 48)
-        assert read_gaussians_ply(clip / "gaussians.ply").means.shape[1] == 2 * 16 * 2 * 2
-        assert np.load(clip / "relevance_pixels.npy").shape == (3, 2, 32, 32)  # chair, table, floor
+        assert read_gaussians_ply(clip / "gaussians.ply").means.shape[1] == per_clip
+        assert np.load(clip / "relevance_pixels.npy").shape == (3, 2, *model.image_size)  # chair, table, floor
         assert (clip / "transforms.json").is_file() and (clip / "semantics.npy").is_file()
 
 
