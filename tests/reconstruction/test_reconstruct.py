@@ -240,3 +240,19 @@ def test_sample_keys_that_could_leave_the_output_folder_are_refused(tmp_path):
     for key in ("../escape", "/abs", "a/../b", "", "a b", "a//b"):
         with pytest.raises(ValueError, match="cannot name an output folder"):
             output_folder(tmp_path, key)
+
+
+def test_a_checkpoint_that_would_run_code_is_refused_not_loaded(tmp_path):
+    from unisplat.safeload import UnsafeFileError
+
+    marker = tmp_path / "code_ran"
+
+    class Payload:  # unpickling it would call Path.touch(marker)
+        def __reduce__(self):
+            return (Path.touch, (marker,))
+
+    evil = tmp_path / "evil.ckpt"
+    torch.save({"hyper_parameters": {"model_config": Payload()}, "state_dict": {}}, evil)
+    with pytest.raises(UnsafeFileError, match=r"evil\.ckpt"):
+        unisplat.load_model(evil)
+    assert not marker.exists()

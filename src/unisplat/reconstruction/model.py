@@ -22,6 +22,7 @@ from unisplat.models.text import TextEncoder, build_text_encoder
 from unisplat.models.unisplat import UniSplat, load_unisplat
 from unisplat.reconstruction.images import ImageSource, InputImages, InputView, load_images
 from unisplat.reconstruction.result import GAUSSIAN_SETS, Reconstruction
+from unisplat.safeload import UnsafeFileError
 from unisplat.types import Cameras, Gaussians, ModelOutput
 
 
@@ -182,7 +183,8 @@ def load_model(
     """A UniSplat checkpoint (of ``unisplat fit`` with ``PretrainTask``) as a :class:`ReconstructionModel`.
 
     Args:
-        checkpoint: the Lightning ``.ckpt`` file (read without running code).
+        checkpoint: the Lightning ``.ckpt`` file, read without running code from it (``unisplat.safeload``; a
+            file that needs code raises ``UnsafeFileError`` naming it).
         device: where the network runs (``cpu``, ``cuda``, ``cuda:1``).
         text_encoder: the query text encoder; None = ``builtin`` at the model's semantic width.
     """
@@ -191,6 +193,8 @@ def load_model(
         raise FileNotFoundError(f"load_model: no checkpoint file at {path!r}")
     try:
         network = load_unisplat(path, map_location="cpu")
+    except UnsafeFileError:  # names the file and the code it would have to run; never loaded here
+        raise
     except (KeyError, ValueError, TypeError, RuntimeError, EOFError, AttributeError, pickle.UnpicklingError) as e:
         raise ValueError(f"load_model: {path!r} is not a UniSplat checkpoint ({type(e).__name__}: {e})") from e
     return ReconstructionModel(network, text_encoder=text_encoder, device=device)
