@@ -127,3 +127,41 @@ def test_bad_boxes_are_refused_and_empty_sets_give_empty_matrices():
     bad[0, 3] = -1
     with pytest.raises(ValueError, match="sizes >= 0"):
         box3d_iou(bad, _boxes(3, 0))
+
+
+def _halfspaces(box: torch.Tensor):
+    """scipy's form A x + b <= 0 of the six faces of a box."""
+    import numpy as np
+
+    R = Rotation.from_euler("ZXY", box[6:9].numpy()).as_matrix()
+    c, h = box[:3].numpy(), box[3:6].numpy() / 2
+    rows = []
+    for k in range(3):
+        for sign in (1.0, -1.0):
+            n = sign * R[:, k]
+            rows.append([*n, -(n @ c + h[k])])
+    return np.array(rows)
+
+
+def test_oriented_boxes_match_scipys_halfspace_intersection_volumes():
+    """An independent exact reference: qhull's half-space intersection, its convex hull volume."""
+    import numpy as np
+    from scipy.optimize import linprog
+    from scipy.spatial import ConvexHull, HalfspaceIntersection
+
+    a, b = _boxes(12, 9, spread=0.3), _boxes(12, 10, spread=0.3)
+    iou = box3d_iou(a, b)
+    checked = 0
+    for i in range(len(a)):
+        for j in range(len(b)):
+            hs = np.concatenate([_halfspaces(a[i]), _halfspaces(b[j])])
+            norm = np.linalg.norm(hs[:, :3], axis=1, keepdims=True)
+            lp = linprog([0, 0, 0, -1], A_ub=np.hstack([hs[:, :3], norm]), b_ub=-hs[:, 3], bounds=[(None, None)] * 3 + [(0, 1)])
+            if lp.status != 0 or lp.x[3] < 1e-3:  # no interior point: (nearly) disjoint
+                assert iou[i, j] < 1e-3
+                continue
+            inter = ConvexHull(HalfspaceIntersection(hs, lp.x[:3]).intersections).volume
+            va, vb = float(a[i, 3:6].prod()), float(b[j, 3:6].prod())
+            assert float(iou[i, j]) == pytest.approx(inter / (va + vb - inter), abs=1e-9)
+            checked += 1
+    assert checked > 60
