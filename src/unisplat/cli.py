@@ -21,6 +21,7 @@ Reconstruction:
 
 Data and tools:
   data synth    generate the built-in synthetic dataset      (unisplat data synth --help)
+  data convert  transforms.json / COLMAP captures -> shards   (unisplat data convert --help)
   data inspect  validate shards, print their schema, write a Rerun recording
   data teach    write a teacher's pseudo labels into a shard set (--report: agreement with the ground truth)
   list          the registered components (encoders, heads, renderers, losses, text encoders, teachers)

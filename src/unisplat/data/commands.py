@@ -1,4 +1,4 @@
-"""``unisplat data synth``, ``unisplat data inspect`` and ``unisplat data teach``."""
+"""``unisplat data synth``, ``unisplat data convert`` (dispatch), ``unisplat data inspect`` and ``unisplat data teach``."""
 
 from __future__ import annotations
 
@@ -8,9 +8,10 @@ import sys
 import time
 from typing import Sequence
 
-USAGE = """usage: unisplat data {synth,inspect,teach} [options]
+USAGE = """usage: unisplat data {synth,convert,inspect,teach} [options]
 
   synth    generate the built-in synthetic dataset (train/val/test shard sets)
+  convert  convert a capture or dataset (transforms.json, COLMAP) into a shard set
   inspect  validate shards, print counts/schema/resolution, optionally write a Rerun recording
   teach    write a teacher's pseudo labels into a shard set (--report: its agreement with the ground truth)
 """
@@ -57,6 +58,10 @@ def main(argv: Sequence[str]) -> None:
     command, rest = argv[0], argv[1:]
     if command == "synth":
         synth_main(rest)
+    elif command == "convert":
+        from unisplat.data.converters.command import main as convert_main
+
+        convert_main(rest)
     elif command == "inspect":
         from unisplat.data.inspect import main as inspect_main
 

@@ -146,7 +146,8 @@ def centred_crop_box(K: np.ndarray, hw: tuple[int, int], out_hw: tuple[int, int]
     cx, cy = float(K[0, 2]), float(K[1, 2])
     half_w = min(cx, W - cx, (w / h) * min(cy, H - cy))
     half_h = half_w * h / w
-    return (cx - half_w, cy - half_h, cx + half_w, cy + half_h)
+    # clamped: rounding can put an edge 1e-15 outside the image, which PIL refuses
+    return (max(0.0, cx - half_w), max(0.0, cy - half_h), min(float(W), cx + half_w), min(float(H), cy + half_h))
 
 
 def window_intrinsics(K: Float[Tensor, "3 3"], box: Box, out_hw: tuple[int, int]) -> Float[Tensor, "3 3"]:

@@ -1,0 +1,369 @@
+"""The conversion machinery (DESIGN §4.3): format scenes -> clips -> shards, resumable per scene.
+
+A format is a module with ``read_scenes(src, split, depth_scale) -> list[Scene]`` (see ``source.py``);
+:data:`FORMATS` names them. :func:`convert` does the rest for every format:
+
+- frames are read and cropped/resized in order (worker processes with ``workers > 1``); bad ones are
+  skipped and counted by reason;
+- the usable frames are cut into clips (``clips.window_starts``); evaluation splits get
+  ``evaluation_index.json`` entries (``clips.evaluation_entry``);
+- each scene is written as its own shard set under ``<out>/<split>/scenes/<scene>/`` by the project's
+  ``ShardWriter`` and closed with an atomic ``scene_report.json``; a rerun with the same options skips
+  scenes whose report is there, so a conversion killed midway and rerun gives the same set;
+- ``<out>/<split>/index.json`` (listing every scene's shards, written last), ``evaluation_index.json``
+  and ``convert_report.json`` (counts of everything skipped, by reason, and the conventions applied).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import importlib
+import json
+import logging
+import multiprocessing
+import re
+from collections import Counter, deque
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from unisplat.data.schema import CLASSES
+from unisplat.data.shards import INDEX_FILE, ShardWriter, read_index, write_evaluation_index, write_index
+from unisplat.files import write_text_atomic
+
+from .clips import evaluation_entry, window_starts
+from .frames import ViewData, finish_intrinsics, process_frame
+from .source import FrameSkip, Scene
+
+log = logging.getLogger(__name__)
+
+CONVERTER_VERSION = "unisplat-convert-1"
+FORMATS = {
+    "transforms": "unisplat.data.converters.transforms",
+    "colmap": "unisplat.data.converters.colmap",
+}
+EVALUATION_SPLITS = ("val", "test")
+REPORT_FILE = "convert_report.json"
+SCENE_REPORT = "scene_report.json"
+SCENES_DIR = "scenes"
+NOT_IN_A_CLIP = "not_in_a_clip"  # usable frames no clip holds: a scene shorter than a clip, or --limit
+
+
+@dataclass(frozen=True)
+class ConvertOptions:
+    """What a conversion produces (all of it is recorded in the report and checked when resuming).
+
+    Args:
+        res: (H, W) of the stored views; every frame is cropped around its principal point and resized.
+        views: frames per clip (training: at least the largest ``context_gap`` + 1).
+        split: split name; the shard set goes to ``<out>/<split>``; ``val`` / ``test`` get an evaluation index.
+        limit: at most this many clips in total (a quick try); None = all.
+        workers: processes reading frames (0 or 1 = in this process).
+        depth_scale: metres per stored depth unit; None = 1e-3 for 16-bit images, 1 for float files.
+        n_context: context views per evaluation entry.
+        samples_per_shard: clips per tar file.
+        background: RGB in [0, 1] that RGBA frames are composited over.
+    """
+
+    res: tuple[int, int] = (256, 256)
+    views: int = 8
+    split: str = "train"
+    limit: int | None = None
+    workers: int = 0
+    depth_scale: float | None = None
+    n_context: int = 2
+    samples_per_shard: int = 32
+    background: tuple[float, float, float] = (1.0, 1.0, 1.0)
+
+    def __post_init__(self) -> None:
+        if len(self.res) != 2 or min(self.res) < 2:
+            raise ValueError(f"convert: res must be (H, W) of at least 2 pixels, got {self.res!r}")
+        if self.views < 1:
+            raise ValueError(f"convert: views must be >= 1, got {self.views}")
+        if self.split in EVALUATION_SPLITS and self.views <= self.n_context:
+            raise ValueError(
+                f"convert: split {self.split!r} needs views > n_context ({self.n_context}) for target views, got {self.views}"
+            )
+        if self.limit is not None and self.limit < 1:
+            raise ValueError(f"convert: limit must be >= 1, got {self.limit}")
+        if self.depth_scale is not None and not self.depth_scale > 0:
+            raise ValueError(f"convert: depth_scale must be > 0, got {self.depth_scale}")
+
+    def fingerprint(self) -> dict[str, Any]:
+        """The options that change what is written (``workers`` does not)."""
+        out = asdict(self)
+        out.pop("workers")
+        out["res"], out["background"] = list(self.res), list(self.background)
+        return out
+
+
+def load_format(name: str):
+    """The format module registered as ``name``."""
+    if name not in FORMATS:
+        raise KeyError(f"convert: unknown format {name!r}; known: {', '.join(sorted(FORMATS))}")
+    return importlib.import_module(FORMATS[name])
+
+
+def scene_slug(name: str) -> str:
+    """A file- and key-safe version of a scene name (letters, digits, _ and -); altered names get a hash."""
+    slug = re.sub(r"[^A-Za-z0-9_-]+", "_", name).strip("_") or "scene"
+    if slug != name:
+        slug = f"{slug}-{hashlib.sha1(name.encode()).hexdigest()[:8]}"
+    return slug
+
+
+class _FrameReader:
+    """Processed frames of a scene in order, in this process or in forked worker processes.
+
+    Workers run no torch code (``process_frame(..., intrinsics=False)``); the window intrinsics are finished
+    here, so forking a process that has used torch is safe.
+    """
+
+    def __init__(self, workers: int, out_hw: tuple[int, int], background) -> None:
+        self.out_hw, self.background = out_hw, background
+        self.pool = None
+        if workers > 1:
+            methods = multiprocessing.get_all_start_methods()
+            context = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+            self.pool = context.Pool(workers, _init_worker)
+
+    def __call__(self, frames) -> Iterator[ViewData | FrameSkip]:
+        if self.pool is None:
+            return (process_frame(frame, self.out_hw, self.background) for frame in frames)
+        args = ((frame, self.out_hw, self.background, False) for frame in frames)
+        results = self.pool.imap(_process_star, args, chunksize=2)
+        return (r if isinstance(r, FrameSkip) else finish_intrinsics(r, self.out_hw) for r in results)
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.terminate()
+            self.pool.join()
+
+
+def _init_worker() -> None:
+    with contextlib.suppress(ImportError):
+        import cv2
+
+        cv2.setNumThreads(1)
+
+
+def _process_star(args) -> ViewData | FrameSkip:
+    return process_frame(*args)
+
+
+def _sample(scene: Scene, key: str, clip: list[ViewData]) -> dict:
+    views = len(clip)
+    h, w = clip[0].rgb.shape[:2]
+    sample = {
+        "__key__": key,
+        "meta": {
+            "scene": scene.name, "dataset": scene.dataset, "views": views, "height": h, "width": w,
+            "frames": [v.id for v in clip], "source": scene.source, "converter": CONVERTER_VERSION,
+        },
+        "rgb": np.stack([v.rgb for v in clip]),
+        "cams": np.stack([v.w2c for v in clip]).astype(np.float32),
+        "K": np.stack([v.K for v in clip]).astype(np.float32),
+    }  # fmt: skip
+    if all(v.depth is not None for v in clip):
+        sample["depth"] = np.stack([v.depth for v in clip]).astype(np.float16)
+    return sample
+
+
+def _clips(views: Iterator[ViewData], n: int, size: int, budget: int | None) -> Iterator[list[ViewData]]:
+    """Windows of ``size`` consecutive views of a stream of ``n`` expected frames (see clips.window_starts):
+    non-overlapping windows, then one ending on the last view; at most ``budget`` of them."""
+    window: deque[ViewData] = deque(maxlen=size)
+    since_clip, made, seen = 0, 0, 0
+    for view in views:
+        window.append(view)
+        seen += 1
+        since_clip += 1
+        if since_clip == size:
+            yield list(window)
+            made, since_clip = made + 1, 0
+            if budget is not None and made >= budget:
+                return
+    if 0 < since_clip < size and seen >= size and (budget is None or made < budget):
+        yield list(window)
+
+
+class _SceneJob:
+    """Convert one scene into ``folder`` (a shard set) and close it with ``scene_report.json``."""
+
+    def __init__(self, scene: Scene, folder: Path, options: ConvertOptions, budget: int | None, reader, progress):
+        self.scene, self.folder, self.options, self.budget = scene, folder, options, budget
+        self.reader, self.progress = reader, progress
+        self.skipped: list[FrameSkip] = list(scene.skipped)
+        self.conventions: Counter[str] = Counter()
+        self.used: set[str] = set()
+        self.usable = 0
+
+    def _views(self) -> Iterator[ViewData]:
+        for result in self.reader(self.scene.frames):
+            self.progress.update(1)
+            if isinstance(result, FrameSkip):
+                self.skipped.append(result)
+                continue
+            self.usable += 1
+            self.conventions.update(result.conventions)
+            yield result
+
+    def run(self) -> dict:
+        slug, opts = scene_slug(self.scene.name), self.options
+        (self.folder / SCENE_REPORT).unlink(missing_ok=True)
+        entries: dict[str, dict | None] = {}
+        sources: Counter[str] = Counter()
+        writer = None
+        clips = 0
+        try:
+            for clip in _clips(self._views(), len(self.scene.frames), opts.views, self.budget):
+                key = f"{slug}_{clips:05d}"
+                if writer is None:
+                    meta = {"dataset": self.scene.dataset, "converter": CONVERTER_VERSION, "scene": self.scene.name}
+                    writer = ShardWriter(self.folder, opts.split, opts.samples_per_shard, meta=meta, classes=CLASSES)
+                    writer.__enter__()
+                writer.write(_sample(self.scene, key, clip))
+                self.used.update(v.id for v in clip)
+                if opts.split in EVALUATION_SPLITS:
+                    entries[key], source = evaluation_entry(clip, opts.n_context)
+                    sources[source] += 1
+                clips += 1
+        except BaseException as err:
+            if writer is not None:
+                writer.__exit__(type(err), err, err.__traceback__)
+            raise
+        if writer is not None:
+            writer.__exit__(None, None, None)
+        unused = self.usable - len(self.used)
+        report = {
+            "scene": self.scene.name, "slug": slug, "source": self.scene.source, "options": opts.fingerprint(),
+            "budget": self.budget, "clips": clips, "frames_listed": len(self.scene.frames) + len(self.scene.skipped),
+            "frames_in_clips": len(self.used), "frames_not_in_a_clip": unused,
+            "skipped": [asdict(s) for s in self.skipped], "conventions": dict(self.conventions),
+            "notes": list(self.scene.notes), "evaluation": entries, "overlap_sources": dict(sources),
+        }  # fmt: skip
+        write_text_atomic(self.folder / SCENE_REPORT, json.dumps(report, indent=1, sort_keys=True))
+        return report
+
+
+def _resumable(folder: Path, options: ConvertOptions, budget: int | None) -> dict | None:
+    """The scene's report when it was completed with the same options (and its shard set is intact)."""
+    path = folder / SCENE_REPORT
+    if not path.is_file():
+        return None
+    report = json.loads(path.read_text())
+    if report.get("options") != options.fingerprint() or report.get("budget") != budget:
+        return None
+    if report["clips"] and not (folder / INDEX_FILE).is_file():
+        return None
+    return report
+
+
+def _finish_split(
+    split_dir: Path, fmt: str, src: str, options: ConvertOptions, reports: list[dict], beyond_limit: int
+) -> dict:
+    """Write the split's evaluation index, report and (last) index.json listing every scene's shards."""
+    shards, counts, layout, index = [], [], None, None
+    for r in reports:
+        if not r["clips"]:
+            continue
+        folder = split_dir / SCENES_DIR / r["slug"]
+        index = read_index(folder)
+        shards += [f"{SCENES_DIR}/{r['slug']}/{name}" for name in index["shards"]]
+        counts += list(index["shard_samples"])
+        layout = layout or {k: index[k] for k in ("views", "height", "width")}
+    skipped = Counter(s["reason"] for r in reports for s in r["skipped"])
+    not_in_clip = sum(r["frames_not_in_a_clip"] for r in reports)
+    conventions = Counter()
+    for r in reports:
+        conventions.update(r["conventions"])
+    notes = sorted({n for r in reports for n in r["notes"]})
+    entries = {k: e for r in reports for k, e in r["evaluation"].items()}
+    report = {
+        "format": fmt, "source": src, "split": options.split, "converter": CONVERTER_VERSION,
+        "options": options.fingerprint(), "clips": sum(r["clips"] for r in reports),
+        "scenes": {"total": len(reports), "with_clips": sum(1 for r in reports if r["clips"]),
+                   "resumed": sum(1 for r in reports if r.get("resumed")), "beyond_limit": beyond_limit},
+        "frames": {"listed": sum(r["frames_listed"] for r in reports),
+                   "in_clips": sum(r["frames_in_clips"] for r in reports),
+                   "skipped": sum(skipped.values()), NOT_IN_A_CLIP: not_in_clip},
+        "skipped_by_reason": dict(sorted(skipped.items())), "conventions": dict(sorted(conventions.items())),
+        "notes": notes,
+        "per_scene": [{k: r[k] for k in ("scene", "slug", "clips", "frames_listed", "frames_in_clips",
+                                          "frames_not_in_a_clip", "skipped", "conventions", "notes")}
+                      for r in reports],
+    }  # fmt: skip
+    if options.split in EVALUATION_SPLITS:
+        sources = Counter()
+        for r in reports:
+            sources.update(r["overlap_sources"])
+        report["evaluation"] = {
+            "entries": len(entries), "null": sum(1 for e in entries.values() if e is None),
+            "overlap_sources": dict(sources),
+            "tags": dict(Counter(e["tag"] for e in entries.values() if e is not None)),
+        }
+    write_text_atomic(split_dir / REPORT_FILE, json.dumps(report, indent=1, sort_keys=True))
+    if not shards:
+        raise ValueError(
+            f"convert: no clip of {options.views} views could be made from {src} ({report['frames']}, skipped "
+            f"{report['skipped_by_reason']}); see {split_dir / REPORT_FILE}"
+        )
+    if options.split in EVALUATION_SPLITS:
+        write_evaluation_index(split_dir, entries)
+    merged = {k: v for k, v in index.items() if k not in ("scene",)}
+    merged.update(layout, shards=shards, shard_samples=counts, samples=sum(counts), source=src, split=options.split)
+    write_index(split_dir, merged)
+    return report
+
+
+def convert(fmt: str, src: str | Path, out: str | Path, options: ConvertOptions = ConvertOptions(),
+            progress: bool = True) -> dict:
+    """Convert ``src`` (format ``fmt``) into the shard set ``<out>/<split>``; returns the conversion report.
+
+    Raises :class:`~unisplat.data.converters.source.FormatError` for a missing required file or field,
+    and ``ValueError`` when no clip at all could be made (the report is written first).
+    """
+    from tqdm import tqdm
+
+    module = load_format(fmt)
+    src = Path(src)
+    scenes = module.read_scenes(src, options.split, options.depth_scale)
+    if not scenes:
+        raise ValueError(f"convert: {src} holds no {fmt} scene")
+    names = Counter(scene_slug(s.name) for s in scenes)
+    if max(names.values()) > 1:
+        raise ValueError(f"convert: scene names repeat in {src}: {[n for n, c in names.items() if c > 1]}")
+    split_dir = Path(out) / options.split
+    split_dir.mkdir(parents=True, exist_ok=True)
+    (split_dir / INDEX_FILE).unlink(missing_ok=True)  # an unfinished conversion never looks complete
+    reader = _FrameReader(options.workers, tuple(options.res), options.background)
+    bar = tqdm(total=sum(len(s.frames) for s in scenes), unit="frame", desc=f"convert {fmt}", disable=not progress)
+    reports, made = [], 0
+    try:
+        for scene in scenes:
+            scene.dataset = scene.dataset or fmt
+            budget = None if options.limit is None else options.limit - made
+            if budget == 0:
+                bar.update(len(scene.frames))
+                continue
+            folder = split_dir / SCENES_DIR / scene_slug(scene.name)
+            report = _resumable(folder, options, budget)
+            if report is not None:
+                report["resumed"] = True
+                bar.update(len(scene.frames))
+            else:
+                report = _SceneJob(scene, folder, options, budget, reader, bar).run()
+            made += report["clips"]
+            reports.append(report)
+    finally:
+        bar.close()
+        reader.close()
+    report = _finish_split(split_dir, fmt, str(src), options, reports, len(scenes) - len(reports))
+    return report
+
+
+__all__ = ["CONVERTER_VERSION", "FORMATS", "ConvertOptions", "convert", "load_format", "scene_slug"]
