@@ -5,7 +5,7 @@
 A capture of ``--frames`` JPEG frames (procedural texture, cameras on an arc) is written in each format's
 layout, then converted; the baseline, timed in the same run, is the work no converter can avoid: decoding each
 JPEG and resizing it to the stored size with PIL. Rows: ``transforms`` pinhole, with 16-bit depth, with OPENCV
-distortion (cv2 undistortion), and ``colmap`` (when pycolmap is installed), each at every ``--workers`` value.
+distortion (cv2 undistortion), each at every ``--workers`` value.
 Prints frames/s and the ratio to the baseline, with the load average (other jobs share the machine).
 """
 
@@ -57,17 +57,6 @@ def write_transforms(root: Path, w2c: np.ndarray, K: np.ndarray, hw, depth: bool
     (root / "transforms.json").write_text(json.dumps(data))
 
 
-def write_colmap(root: Path, w2c: np.ndarray, K: np.ndarray, hw) -> bool:
-    try:
-        import pycolmap
-    except ImportError:
-        return False
-    from unisplat.data.converters.colmap import write_model_for_tests  # noqa: F401  (exists once colmap lands)
-
-    write_model_for_tests(root / "sparse" / "0", w2c, K, hw, [f"frame_{i:05d}.jpg" for i in range(len(w2c))])
-    return True
-
-
 def baseline(root: Path, n: int, res: tuple[int, int]) -> float:
     start = time.perf_counter()
     for path in sorted((root / "images").iterdir())[:n]:
@@ -103,14 +92,6 @@ def main() -> None:
             for workers in args.workers:
                 opts = ConvertOptions(res=res, views=args.views, workers=workers)
                 rows.append((name, workers, timed("transforms", tmp / "cap", tmp / f"out_{name}_{workers}", opts)))
-        try:
-            has_colmap = write_colmap(tmp / "cap", w2c, K, hw)
-        except ImportError:
-            has_colmap = False
-        if has_colmap:
-            for workers in args.workers:
-                opts = ConvertOptions(res=res, views=args.views, workers=workers)
-                rows.append(("colmap", workers, timed("colmap", tmp / "cap", tmp / f"out_colmap_{workers}", opts)))
     load = os.getloadavg()
     print(f"{args.frames} JPEG frames {hw[1]}x{hw[0]} -> {res[1]}x{res[0]}, clips of {args.views}; "
           f"{os.cpu_count()} CPUs, load average {load[0]:.1f} {load[1]:.1f} {load[2]:.1f}")
