@@ -5,7 +5,8 @@
 A capture of ``--frames`` JPEG frames (procedural texture, cameras on an arc) is written in each format's
 layout, then converted; the baseline, timed in the same run, is the work no converter can avoid: decoding each
 JPEG and resizing it to the stored size with PIL. Rows: ``transforms`` pinhole, with 16-bit depth, with OPENCV
-distortion (cv2 undistortion), each at every ``--workers`` value.
+distortion (cv2 undistortion), and ``colmap`` (PINHOLE, pycolmap installed), each at every ``--workers``
+value (frame-reading threads).
 Prints frames/s and the ratio to the baseline, with the load average (other jobs share the machine).
 """
 
@@ -57,6 +58,23 @@ def write_transforms(root: Path, w2c: np.ndarray, K: np.ndarray, hw, depth: bool
     (root / "transforms.json").write_text(json.dumps(data))
 
 
+def write_colmap(root: Path, w2c: np.ndarray, K: np.ndarray, hw) -> bool:
+    """root/sparse/0 (PINHOLE, no points) written by pycolmap; False when pycolmap is not installed."""
+    try:
+        import pycolmap
+    except ImportError:
+        return False
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(pycolmap.Camera(camera_id=1, model="PINHOLE", width=hw[1], height=hw[0],
+                                                    params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]]))  # fmt: skip
+    for i, m in enumerate(w2c):
+        image = pycolmap.Image(name=f"frame_{i:05d}.jpg", keypoints=np.zeros((0, 2)), camera_id=1, image_id=i + 1)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(m[:3, :3]), m[:3, 3]))
+    (root / "sparse" / "0").mkdir(parents=True)
+    rec.write_binary(str(root / "sparse" / "0"))
+    return True
+
+
 def baseline(root: Path, n: int, res: tuple[int, int]) -> float:
     start = time.perf_counter()
     for path in sorted((root / "images").iterdir())[:n]:
@@ -92,6 +110,10 @@ def main() -> None:
             for workers in args.workers:
                 opts = ConvertOptions(res=res, views=args.views, workers=workers)
                 rows.append((name, workers, timed("transforms", tmp / "cap", tmp / f"out_{name}_{workers}", opts)))
+        if write_colmap(tmp / "cap", w2c, K, hw):
+            for workers in args.workers:
+                opts = ConvertOptions(res=res, views=args.views, workers=workers)
+                rows.append(("colmap", workers, timed("colmap", tmp / "cap", tmp / f"out_colmap_{workers}", opts)))
     load = os.getloadavg()
     print(f"{args.frames} JPEG frames {hw[1]}x{hw[0]} -> {res[1]}x{res[0]}, clips of {args.views}; "
           f"{os.cpu_count()} CPUs, load average {load[0]:.1f} {load[1]:.1f} {load[2]:.1f}")

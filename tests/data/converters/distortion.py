@@ -22,13 +22,35 @@ def distort_fisheye(x: np.ndarray, y: np.ndarray, k1, k2, k3, k4) -> tuple[np.nd
     return x * scale, y * scale
 
 
-def undistort_points(xd: np.ndarray, yd: np.ndarray, distort, coeffs, iterations: int = 60):
-    """Invert ``distort`` by fixed-point iteration (fine for the mild distortions of the tests)."""
-    x, y = xd.copy(), yd.copy()
-    for _ in range(iterations):
-        dx, dy = distort(x, y, *coeffs)
-        x, y = x + (xd - dx), y + (yd - dy)
-    return x, y
+def undistort_points(xd: np.ndarray, yd: np.ndarray, distort, coeffs, iterations: int = 50):
+    """Invert ``distort`` numerically; points where the inverse does not converge come back as NaN.
+
+    Radial-tangential: x = (x_d - tangential(x)) / radial(x) iterated; fisheye: Newton on
+    theta_d = theta (1 + k1 theta^2 + ...), then r = tan(theta).
+    """
+    if distort is distort_fisheye:
+        k1, k2, k3, k4 = coeffs
+        rd = np.sqrt(xd * xd + yd * yd)
+        theta = rd.copy()
+        for _ in range(iterations):
+            t2 = theta * theta
+            f = theta * (1 + k1 * t2 + k2 * t2**2 + k3 * t2**3 + k4 * t2**4) - rd
+            df = 1 + 3 * k1 * t2 + 5 * k2 * t2**2 + 7 * k3 * t2**3 + 9 * k4 * t2**4
+            theta = theta - f / df
+        scale = np.where(rd > 1e-12, np.tan(theta) / np.maximum(rd, 1e-12), 1.0)
+        x, y = xd * scale, yd * scale
+    else:
+        k1, k2, p1, p2 = coeffs[:4]
+        k3 = coeffs[4] if len(coeffs) > 4 else 0.0
+        x, y = xd.copy(), yd.copy()
+        for _ in range(iterations):
+            r2 = x * x + y * y
+            radial = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
+            dx, dy = 2 * p1 * x * y + p2 * (r2 + 2 * x * x), p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+            x, y = (xd - dx) / radial, (yd - dy) / radial
+    fx, fy = distort(x, y, *coeffs)
+    bad = ~(np.abs(fx - xd) + np.abs(fy - yd) < 1e-6)
+    return np.where(bad, np.nan, x), np.where(bad, np.nan, y)
 
 
 def bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -52,13 +74,27 @@ def distorted_image(img: np.ndarray, K: np.ndarray, distort, coeffs) -> np.ndarr
     u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
     xd, yd = (u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]
     x, y = undistort_points(xd, yd, distort, coeffs)
+    ok = np.isfinite(x) & np.isfinite(y)
+    assert ok.all(), f"the test distortion does not invert at {(~ok).sum()} pixels: make it milder"
     out = bilinear(img.astype(np.float64), x * K[0, 0] + K[0, 2], y * K[1, 1] + K[1, 2])
     return (out + 0.5).clip(0, 255).astype(np.uint8)
 
 
 def resample_pinhole(img: np.ndarray, K_src: np.ndarray, K_dst: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
-    """``img`` (pinhole, K_src) seen by a pinhole camera with K_dst at the same pose, float [h, w, C]."""
+    """``img`` (pinhole, K_src) seen by a pinhole camera with K_dst at the same pose, float [h, w, C]; NaN where
+    that camera sees beyond ``img``."""
     h, w = hw
+    H, W = img.shape[:2]
     u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     x, y = (u - K_dst[0, 2]) / K_dst[0, 0], (v - K_dst[1, 2]) / K_dst[1, 1]
-    return bilinear(img.astype(np.float64), x * K_src[0, 0] + K_src[0, 2], y * K_src[1, 1] + K_src[1, 2])
+    us, vs = x * K_src[0, 0] + K_src[0, 2], y * K_src[1, 1] + K_src[1, 2]
+    out = bilinear(img.astype(np.float64), us, vs)
+    inside = (us >= 0.5) & (us <= W - 0.5) & (vs >= 0.5) & (vs <= H - 0.5)
+    return np.where(inside[..., None], out, np.nan)
+
+
+def image_error(rgb: np.ndarray, reference: np.ndarray, border: int = 2) -> float:
+    """Mean absolute difference over the pixels the reference covers, ``border`` pixels in from the edges."""
+    diff = np.abs(rgb.astype(np.float64) - reference)[border:-border, border:-border]
+    assert np.isfinite(diff).mean() > 0.5, "the reference covers too little of the image"
+    return float(np.nanmean(diff))

@@ -136,7 +136,7 @@ def test_the_datamodule_reads_a_converted_set_with_bounded_context_sampling(tmp_
     assert len(val) == sum(e is not None for e in json.loads((tmp_path / "data/val/evaluation_index.json").read_text()).values())
 
 
-def test_worker_processes_write_the_same_bytes_as_one_process(tmp_path):
+def test_worker_threads_write_the_same_bytes_as_one_thread(tmp_path):
     write_transforms(tmp_path / "scene", make_capture(seed=32, views=4), depth=True)
     one = convert("transforms", tmp_path / "scene", tmp_path / "one", ConvertOptions(res=(16, 16), views=2), progress=False)
     two = convert("transforms", tmp_path / "scene", tmp_path / "two", ConvertOptions(res=(16, 16), views=2, workers=2),

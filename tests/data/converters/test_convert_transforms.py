@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 import torch
-from captures import c2w_opengl, make_capture, write_transforms
-from distortion import distort_fisheye, distort_opencv, distorted_image, resample_pinhole
+from captures import smooth, c2w_opengl, make_capture, write_transforms
+from distortion import distort_fisheye, distort_opencv, distorted_image, image_error, resample_pinhole
 from PIL import Image
 
 from unisplat.data.converters import ConvertOptions, FormatError, convert
@@ -123,7 +123,7 @@ def test_nerf_synthetic_rgba_without_extension_and_camera_angle_x(tmp_path):
 
 @pytest.mark.parametrize("model", ["OPENCV", "ngp_no_model", "OPENCV_FISHEYE"])
 def test_distorted_frames_are_undistorted_to_the_pinhole_image(tmp_path, model):
-    cap = make_capture(seed=5, views=2, hw=(60, 80), shift=(0, 0))
+    cap = smooth(make_capture(seed=5, views=2, hw=(60, 80), shift=(0, 0)))
     if model == "OPENCV_FISHEYE":
         coeffs, distort = {"k1": -0.1, "k2": 0.01, "k3": 0.0, "k4": 0.0}, distort_fisheye
         extra, args = {"camera_model": "OPENCV_FISHEYE", **coeffs}, (-0.1, 0.01, 0.0, 0.0)
@@ -131,7 +131,7 @@ def test_distorted_frames_are_undistorted_to_the_pinhole_image(tmp_path, model):
         coeffs, distort = {"k1": -0.4, "k2": 0.1, "p1": 0.002, "p2": -0.001}, distort_opencv
         extra, args = ({"camera_model": "OPENCV"} if model == "OPENCV" else {}) | coeffs, (-0.4, 0.1, 0.002, -0.001)
     images = [distorted_image(cap.rgb[i], cap.K[i], distort, args) for i in range(2)]
-    out_hw = (40, 40)
+    out_hw = (30, 40)
 
     def error(folder_extra: dict, name: str) -> float:
         write_transforms(tmp_path / name, cap, depth=False, images=images, extra=folder_extra)
@@ -140,12 +140,12 @@ def test_distorted_frames_are_undistorted_to_the_pinhole_image(tmp_path, model):
         errs = []
         for i in range(2):
             ref = resample_pinhole(cap.rgb[i], cap.K[i], sample["K"][i].astype(np.float64), out_hw)
-            errs.append(np.abs(sample["rgb"][i][4:-4, 4:-4] - ref[4:-4, 4:-4]).mean())
+            errs.append(image_error(sample["rgb"][i], ref))
         return float(np.mean(errs))
 
     undistorted = error(extra, "undistorted")
     ignored = error({"camera_model": "PINHOLE"}, "ignored")
-    assert undistorted < 0.45 * ignored and undistorted < 4.0, (undistorted, ignored)  # measured: ~2.4 vs ~7.4
+    assert undistorted < 0.35 * ignored and undistorted < 4.0, (undistorted, ignored)  # measured 1.0-2.8 vs 12
 
 
 def test_listed_but_missing_frames_and_nonfinite_poses_are_skipped_and_counted(tmp_path):

@@ -26,7 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="frames per clip (default 8; training: >= the largest context_gap + 1)")
     parser.add_argument("--split", default="train", help="split name (default train); val/test get evaluation_index.json")
     parser.add_argument("--limit", type=int, default=None, help="at most N clips in total (a quick try)")
-    parser.add_argument("--workers", type=int, default=0, help="frame-reading processes (default 0 = this process)")
+    parser.add_argument("--workers", type=int, default=0, help="frame-reading threads (default 0 = the main thread)")
     parser.add_argument("--depth-scale", type=float, default=None,
                         help="metres per stored depth unit (default 0.001 for 16-bit depth images, 1 for float files)")
     parser.add_argument("--n-context", type=int, default=2, help="context views per evaluation entry (default 2)")

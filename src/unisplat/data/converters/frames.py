@@ -1,8 +1,8 @@
 """Reading one source frame into a shard view: image checks, RGBA compositing, undistortion, depth, and the
 project's centred crop + resize (``centred_crop_box`` / ``window_intrinsics`` of ``data/views.py``).
 
-:func:`process_frame` is a plain function of picklable inputs, so the machinery can run it in worker
-processes. It returns a :class:`ViewData` or, for a frame that cannot be used, a :class:`FrameSkip`.
+:func:`process_frame` is a plain function of its inputs, so the machinery can run it in worker threads.
+It returns a :class:`ViewData` or, for a frame that cannot be used, a :class:`FrameSkip`.
 """
 
 from __future__ import annotations
@@ -46,7 +46,6 @@ class ViewData:
     depth: np.ndarray | None = None
     observed: frozenset[int] | None = None
     conventions: list[str] = field(default_factory=list)
-    box: tuple[float, float, float, float] | None = None  # set until finish_intrinsics: the crop in source pixels
 
 
 def _skip(frame: Frame, reason: str, detail: str) -> FrameSkip:
@@ -146,16 +145,9 @@ def _load_depth(frame: Frame, hw: tuple[int, int]) -> np.ndarray | FrameSkip:
 
 
 def process_frame(
-    frame: Frame,
-    out_hw: tuple[int, int],
-    background: tuple[float, float, float] = (1.0, 1.0, 1.0),
-    intrinsics: bool = True,
+    frame: Frame, out_hw: tuple[int, int], background: tuple[float, float, float] = (1.0, 1.0, 1.0)
 ) -> ViewData | FrameSkip:
-    """Read, check, undistort, crop (principal point centred) and resize one frame to ``out_hw``.
-
-    With ``intrinsics=False`` the view keeps its source K and crop box for :func:`finish_intrinsics`, and the
-    call runs no torch code (worker processes forked from a process that uses torch stay safe).
-    """
+    """Read, check, undistort, crop (principal point centred) and resize one frame to ``out_hw``."""
     bad_pose = pose_problem(frame.w2c)
     if bad_pose is not None:
         return _skip(frame, *bad_pose)
@@ -182,25 +174,15 @@ def process_frame(
         rgb, depth, K = undistort(rgb, depth, K, frame.distortion)
         conventions.append(f"undistorted_{frame.distortion.model}")
     box = centred_crop_box(K, hw, out_hw)
-    view = ViewData(
+    return ViewData(
         id=frame.id,
         rgb=np.ascontiguousarray(resize_image(rgb, box, out_hw)),
         w2c=np.asarray(frame.w2c, dtype=np.float64),
-        K=K,
+        K=window_intrinsics(torch.from_numpy(K), box, out_hw).numpy(),
         depth=None if depth is None else np.ascontiguousarray(resize_nearest(depth, box, out_hw)),
         observed=frame.observed,
         conventions=conventions,
-        box=box,
     )
-    return finish_intrinsics(view, out_hw) if intrinsics else view
 
 
-def finish_intrinsics(view: ViewData, out_hw: tuple[int, int]) -> ViewData:
-    """Replace the source K of a view read with ``intrinsics=False`` by the K of its stored window."""
-    if view.box is not None:
-        view.K = window_intrinsics(torch.from_numpy(view.K), view.box, out_hw).numpy()
-        view.box = None
-    return view
-
-
-__all__ = ["ViewData", "composite_over", "finish_intrinsics", "process_frame", "read_depth", "read_image", "undistort"]
+__all__ = ["ViewData", "composite_over", "process_frame", "read_depth", "read_image", "undistort"]

@@ -3,7 +3,7 @@
 A format is a module with ``read_scenes(src, split, depth_scale) -> list[Scene]`` (see ``source.py``);
 :data:`FORMATS` names them. :func:`convert` does the rest for every format:
 
-- frames are read and cropped/resized in order (worker processes with ``workers > 1``); bad ones are
+- frames are read and cropped/resized in order (worker threads with ``workers > 1``); bad ones are
   skipped and counted by reason;
 - the usable frames are cut into clips (``clips.window_starts``); evaluation splits get
   ``evaluation_index.json`` entries (``clips.evaluation_entry``);
@@ -16,15 +16,14 @@ A format is a module with ``read_scenes(src, split, depth_scale) -> list[Scene]`
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import importlib
 import json
 import logging
-import multiprocessing
 import re
 from collections import Counter, deque
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -36,7 +35,7 @@ from unisplat.data.shards import INDEX_FILE, ShardWriter, read_index, write_eval
 from unisplat.files import write_text_atomic
 
 from .clips import evaluation_entry, window_starts
-from .frames import ViewData, finish_intrinsics, process_frame
+from .frames import ViewData, process_frame
 from .source import FrameSkip, Scene
 
 log = logging.getLogger(__name__)
@@ -62,7 +61,7 @@ class ConvertOptions:
         views: frames per clip (training: at least the largest ``context_gap`` + 1).
         split: split name; the shard set goes to ``<out>/<split>``; ``val`` / ``test`` get an evaluation index.
         limit: at most this many clips in total (a quick try); None = all.
-        workers: processes reading frames (0 or 1 = in this process).
+        workers: threads reading frames (0 or 1 = the calling thread).
         depth_scale: metres per stored depth unit; None = 1e-3 for 16-bit images, 1 for float files.
         n_context: context views per evaluation entry.
         samples_per_shard: clips per tar file.
@@ -117,42 +116,31 @@ def scene_slug(name: str) -> str:
 
 
 class _FrameReader:
-    """Processed frames of a scene in order, in this process or in forked worker processes.
+    """Processed frames of a scene, in order, read in this thread or by ``workers`` threads.
 
-    Workers run no torch code (``process_frame(..., intrinsics=False)``); the window intrinsics are finished
-    here, so forking a process that has used torch is safe.
+    Threads, not processes: decoding, resampling (PIL, OpenCV) and PNG encoding release the GIL, and forking
+    a process that runs torch can deadlock its children. At most ``2 * workers`` frames are in flight.
     """
 
     def __init__(self, workers: int, out_hw: tuple[int, int], background) -> None:
-        self.out_hw, self.background = out_hw, background
-        self.pool = None
-        if workers > 1:
-            methods = multiprocessing.get_all_start_methods()
-            context = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
-            self.pool = context.Pool(workers, _init_worker)
+        self.out_hw, self.background, self.workers = out_hw, background, workers
+        self.pool = ThreadPoolExecutor(workers, thread_name_prefix="convert") if workers > 1 else None
 
     def __call__(self, frames) -> Iterator[ViewData | FrameSkip]:
         if self.pool is None:
-            return (process_frame(frame, self.out_hw, self.background) for frame in frames)
-        args = ((frame, self.out_hw, self.background, False) for frame in frames)
-        results = self.pool.imap(_process_star, args, chunksize=2)
-        return (r if isinstance(r, FrameSkip) else finish_intrinsics(r, self.out_hw) for r in results)
+            yield from (process_frame(frame, self.out_hw, self.background) for frame in frames)
+            return
+        pending: deque = deque()
+        for frame in frames:
+            pending.append(self.pool.submit(process_frame, frame, self.out_hw, self.background))
+            if len(pending) >= 2 * self.workers:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
 
     def close(self) -> None:
         if self.pool is not None:
-            self.pool.terminate()
-            self.pool.join()
-
-
-def _init_worker() -> None:
-    with contextlib.suppress(ImportError):
-        import cv2
-
-        cv2.setNumThreads(1)
-
-
-def _process_star(args) -> ViewData | FrameSkip:
-    return process_frame(*args)
+            self.pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _sample(scene: Scene, key: str, clip: list[ViewData]) -> dict:
