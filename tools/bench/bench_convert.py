@@ -23,8 +23,8 @@ import numpy as np
 from PIL import Image
 
 from unisplat.data.converters import ConvertOptions, convert
-from unisplat.data.converters.source import GL_TO_CV, invert_rigid
 from unisplat.data.synthetic.cameras import look_at
+from unisplat.export.nerfstudio import opencv_w2c_to_opengl_c2w
 
 
 def write_capture(root: Path, frames: int, hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -48,7 +48,7 @@ def write_capture(root: Path, frames: int, hw: tuple[int, int]) -> tuple[np.ndar
 def write_transforms(root: Path, w2c: np.ndarray, K: np.ndarray, hw, depth: bool, distortion: bool) -> None:
     frames = []
     for i, m in enumerate(w2c):
-        frame = {"file_path": f"images/frame_{i:05d}.jpg", "transform_matrix": (invert_rigid(m) @ GL_TO_CV).tolist()}
+        frame = {"file_path": f"images/frame_{i:05d}.jpg", "transform_matrix": opencv_w2c_to_opengl_c2w(m[None])[0].tolist()}
         if depth:
             frame["depth_file_path"] = f"depth/frame_{i:05d}.png"
         frames.append(frame)

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from unisplat.data.converters.source import GL_TO_CV, invert_rigid
 from unisplat.data.synthetic import generate_scene
+from unisplat.export.nerfstudio import opencv_w2c_to_opengl_c2w
 
 
 @dataclass
@@ -58,7 +58,7 @@ def smooth(cap: Capture, radius: float = 1.5) -> Capture:
 
 def c2w_opengl(w2c: np.ndarray) -> np.ndarray:
     """The nerfstudio / instant-ngp ``transform_matrix`` of an OpenCV world-to-camera."""
-    return invert_rigid(w2c) @ GL_TO_CV
+    return opencv_w2c_to_opengl_c2w(w2c[None])[0]
 
 
 def write_transforms(folder: Path, cap: Capture, *, name: str = "transforms.json", with_ext: bool = True,

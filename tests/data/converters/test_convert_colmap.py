@@ -91,3 +91,23 @@ def test_colmap_refuses_other_models_by_name_and_skips_missing_images(tmp_path):
     (tmp_path / "nothing" / "images").mkdir(parents=True)
     with pytest.raises(FormatError, match="no sparse model"):
         convert("colmap", tmp_path / "nothing", tmp_path / "out3", progress=False)
+
+
+def test_what_the_project_exports_converts_back_to_the_same_cameras(tmp_path):
+    from unisplat.export.colmap import write_colmap_text
+    from unisplat.export.nerfstudio import write_transforms_json
+
+    cap = make_capture(seed=63, views=3)
+    (tmp_path / "p" / "images").mkdir(parents=True)
+    names = [f"view_{i}.png" for i in range(3)]
+    for name, img in zip(names, cap.rgb):
+        Image.fromarray(img).save(tmp_path / "p" / "images" / name)
+    sizes = [cap.hw] * 3
+    write_colmap_text(tmp_path / "p" / "sparse" / "0", names, cap.w2c, cap.K, sizes)
+    write_transforms_json(tmp_path / "p" / "transforms.json", [f"images/{n}" for n in names], cap.w2c, cap.K, sizes)
+    for fmt in ("colmap", "transforms"):
+        report = convert(fmt, tmp_path / "p", tmp_path / fmt, ConvertOptions(res=(16, 16), views=3), progress=False)
+        (sample,) = samples_of(tmp_path / fmt / "train")
+        np.testing.assert_allclose(sample["cams"], cap.w2c, atol=1e-5)
+        np.testing.assert_allclose(sample["K"], np.stack([centred_K(k, cap.hw, (16, 16)) for k in cap.K]), atol=1e-4)
+        assert report["conventions"] == {} and not any("distortion" in n for n in report["notes"])  # zero k = pinhole

@@ -12,7 +12,7 @@ from distortion import distort_fisheye, distort_opencv, distorted_image, image_e
 from PIL import Image
 
 from unisplat.data.converters import ConvertOptions, FormatError, convert
-from unisplat.data.converters.source import c2w_opengl_to_w2c
+from unisplat.export.nerfstudio import opengl_c2w_to_opencv_w2c
 from unisplat.data.shards import index_urls, iter_samples, read_evaluation_index
 from unisplat.data.synthetic.overlap import context_overlap, visible_mask
 
@@ -76,13 +76,13 @@ def test_opengl_camera_to_world_becomes_opencv_world_to_camera():
     # an OpenGL camera at (1, 2, 3) looking down world -z with world +y up on screen
     c2w_gl = np.eye(4)
     c2w_gl[:3, 3] = [1.0, 2.0, 3.0]
-    w2c = c2w_opengl_to_w2c(c2w_gl)
+    w2c = opengl_c2w_to_opencv_w2c(c2w_gl[None])[0]
     ahead, above = np.array([1.0, 2.0, -2.0, 1.0]), np.array([1.0, 3.0, 3.0 - 5.0, 1.0])
     assert (w2c @ ahead)[:3] == pytest.approx([0, 0, 5])  # OpenCV: +z forward
     assert (w2c @ above)[1] < 0  # OpenCV: +y down, so a point above is at negative y
     assert (-w2c[:3, :3].T @ w2c[:3, 3]) == pytest.approx([1, 2, 3])  # c2w -> w2c: the centre is c2w's translation
     cap = make_capture(seed=2, views=2)
-    np.testing.assert_allclose(c2w_opengl_to_w2c(c2w_opengl(cap.w2c[1])), cap.w2c[1], atol=1e-12)
+    np.testing.assert_allclose(opengl_c2w_to_opencv_w2c(c2w_opengl(cap.w2c[1])[None])[0], cap.w2c[1], atol=1e-12)
 
 
 def test_applied_transform_is_undone_and_per_frame_intrinsics_are_used(tmp_path):

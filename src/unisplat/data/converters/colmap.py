@@ -78,6 +78,11 @@ def find_models(src: Path) -> list[tuple[str, Path, Path]]:
 
 def camera_intrinsics(camera, where: str) -> tuple[np.ndarray, Distortion | None]:
     """Pixel K and the distortion of a pycolmap camera; refuses models other than the supported ones."""
+    K, distortion = _camera_model(camera, where)
+    return K, None if distortion is None or distortion.is_identity else distortion
+
+
+def _camera_model(camera, where: str) -> tuple[np.ndarray, Distortion | None]:
     model, p = camera.model.name, [float(x) for x in camera.params]
     if model == "SIMPLE_PINHOLE":
         return pinhole_K(p[0], p[0], p[1], p[2]), None

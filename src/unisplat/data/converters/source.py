@@ -27,7 +27,6 @@ BAD_INTRINSICS = "bad_intrinsics"
 MISSING_DEPTH = "missing_depth"
 UNREADABLE_DEPTH = "unreadable_depth"
 
-GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])  # flips camera y and z: OpenGL/Blender axes <-> OpenCV axes
 _RIGID_TOL = 1e-4
 
 
@@ -140,20 +139,6 @@ def pose_problem(matrix: np.ndarray) -> tuple[str, str] | None:
     return None
 
 
-def c2w_opengl_to_w2c(c2w_gl: np.ndarray) -> np.ndarray:
-    """World-to-camera (OpenCV axes) from an OpenGL/Blender camera-to-world (x right, y up, z backward)."""
-    c2w_cv = np.asarray(c2w_gl, dtype=np.float64) @ GL_TO_CV
-    return invert_rigid(c2w_cv)
-
-
-def invert_rigid(m: np.ndarray) -> np.ndarray:
-    """Inverse of a rigid 4x4 transform (R^T, -R^T t)."""
-    out = np.eye(4)
-    out[:3, :3] = m[:3, :3].T
-    out[:3, 3] = -m[:3, :3].T @ m[:3, 3]
-    return out
-
-
 def pinhole_K(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
@@ -181,12 +166,9 @@ __all__ = [
     "FormatError",
     "Frame",
     "FrameSkip",
-    "GL_TO_CV",
     "Scene",
-    "c2w_opengl_to_w2c",
     "focal_from_fov",
     "intrinsics_problem",
-    "invert_rigid",
     "natural_key",
     "pinhole_K",
     "pose_problem",

@@ -27,6 +27,8 @@ from typing import Any
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
+from unisplat.export.nerfstudio import opengl_c2w_to_opencv_w2c
+
 from .source import (
     MISSING_IMAGE,
     UNREADABLE_IMAGE,
@@ -35,7 +37,6 @@ from .source import (
     Frame,
     FrameSkip,
     Scene,
-    c2w_opengl_to_w2c,
     focal_from_fov,
     natural_key,
     pinhole_K,
@@ -99,6 +100,8 @@ def distortion_of(where: str, values: dict) -> Distortion | None:
     """The frame's distortion from ``camera_model`` and its coefficients (see the module docstring)."""
     k = {name: _number(where, values, name, 0.0) for name in ("k1", "k2", "k3", "k4", "p1", "p2")}
     model = values.get("camera_model")
+    if model in ("OPENCV", "OPENCV_FISHEYE", None) and not any(k.values()):
+        return None  # all coefficients zero: a pinhole (what exporters write for undistorted images)
     if model is None:
         if values.get("is_fisheye"):
             return Distortion("fisheye", (k["k1"], k["k2"], k["k3"], k["k4"]), "is_fisheye without camera_model")
@@ -206,7 +209,7 @@ def read_transforms(path: Path, name: str, split: str = "train", depth_scale: fl
         depth = None
         if "depth_file_path" in entry:
             depth = folder / str(entry["depth_file_path"])
-        frames.append(Frame(frame_id, image, c2w_opengl_to_w2c(c2w), K, size, distortion_of(where, values),
+        frames.append(Frame(frame_id, image, opengl_c2w_to_opencv_w2c(c2w), K, size, distortion_of(where, values),
                             depth, depth_scale))  # fmt: skip
     frames.sort(key=lambda f: natural_key(f.id))
     notes += [f"intrinsics from {how}" for how in sorted(hows)]
