@@ -7,9 +7,10 @@ A format is a module with ``read_scenes(src, split, depth_scale) -> list[Scene]`
   skipped and counted by reason;
 - the usable frames are cut into clips (``clips.window_starts``); evaluation splits get
   ``evaluation_index.json`` entries (``clips.evaluation_entry``);
-- each scene is written as its own shard set under ``<out>/<split>/scenes/<scene>/`` by the project's
-  ``ShardWriter`` and closed with an atomic ``scene_report.json``; a rerun with the same options skips
-  scenes whose report is there, so a conversion killed midway and rerun gives the same set;
+- each scene is written as its own shard set in ``<out>/<split>/.scenes/<scene>/`` by the project's
+  ``ShardWriter``; its finished tars move to ``<out>/<split>/<scene>-<split>-%06d.tar`` and an atomic
+  ``scene_report.json`` closes it; a rerun with the same options skips scenes whose report and shards are
+  there, so a conversion killed midway and rerun gives the same set;
 - ``<out>/<split>/index.json`` (listing every scene's shards, written last), ``evaluation_index.json``
   and ``convert_report.json`` (counts of everything skipped, by reason, and the conventions applied).
 """
@@ -20,6 +21,7 @@ import hashlib
 import importlib
 import json
 import logging
+import os
 import re
 from collections import Counter, deque
 from collections.abc import Iterator
@@ -48,7 +50,7 @@ FORMATS = {
 EVALUATION_SPLITS = ("val", "test")
 REPORT_FILE = "convert_report.json"
 SCENE_REPORT = "scene_report.json"
-SCENES_DIR = "scenes"
+SCENES_DIR = ".scenes"  # per-scene staging folders and reports, under the split folder
 NOT_IN_A_CLIP = "not_in_a_clip"  # usable frames no clip holds: a scene shorter than a clip, or --limit
 
 
@@ -224,18 +226,31 @@ class _SceneJob:
             if writer is not None:
                 writer.__exit__(type(err), err, err.__traceback__)
             raise
+        index = None
         if writer is not None:
             writer.__exit__(None, None, None)
+            index = self._publish()
         unused = self.usable - len(self.used)
         report = {
             "scene": self.scene.name, "slug": slug, "source": self.scene.source, "options": opts.fingerprint(),
             "budget": self.budget, "clips": clips, "frames_listed": len(self.scene.frames) + len(self.scene.skipped),
             "frames_in_clips": len(self.used), "frames_not_in_a_clip": unused,
             "skipped": [asdict(s) for s in self.skipped], "conventions": dict(self.conventions),
-            "notes": list(self.scene.notes), "evaluation": entries, "overlap_sources": dict(sources),
+            "notes": list(self.scene.notes), "evaluation": entries, "overlap_sources": dict(sources), "index": index,
         }  # fmt: skip
         write_text_atomic(self.folder / SCENE_REPORT, json.dumps(report, indent=1, sort_keys=True))
         return report
+
+    def _publish(self) -> dict:
+        """Move the scene's finished shards into the split folder as ``<scene>-<split>-%06d.tar``; return the
+        scene's index with those names (its own index.json, which names the old places, is removed)."""
+        index = read_index(self.folder)
+        split_dir = self.folder.parent.parent
+        names = [f"{scene_slug(self.scene.name)}-{name}" for name in index["shards"]]
+        for old, new in zip(index["shards"], names):
+            os.replace(self.folder / old, split_dir / new)
+        (self.folder / INDEX_FILE).unlink()
+        return {**index, "shards": names}
 
 
 def _resumable(folder: Path, options: ConvertOptions, budget: int | None) -> dict | None:
@@ -246,7 +261,8 @@ def _resumable(folder: Path, options: ConvertOptions, budget: int | None) -> dic
     report = json.loads(path.read_text())
     if report.get("options") != options.fingerprint() or report.get("budget") != budget:
         return None
-    if report["clips"] and not (folder / INDEX_FILE).is_file():
+    split_dir = folder.parent.parent
+    if report["clips"] and not all((split_dir / name).is_file() for name in report["index"]["shards"]):
         return None
     return report
 
@@ -259,9 +275,8 @@ def _finish_split(
     for r in reports:
         if not r["clips"]:
             continue
-        folder = split_dir / SCENES_DIR / r["slug"]
-        index = read_index(folder)
-        shards += [f"{SCENES_DIR}/{r['slug']}/{name}" for name in index["shards"]]
+        index = r["index"]
+        shards += list(index["shards"])
         counts += list(index["shard_samples"])
         layout = layout or {k: index[k] for k in ("views", "height", "width")}
     skipped = Counter(s["reason"] for r in reports for s in r["skipped"])
