@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -13,7 +14,8 @@ import pytest
 from captures import make_capture, write_transforms
 
 from unisplat.data.converters import ConvertOptions, convert
-from unisplat.data.converters import frames as frames_module
+from unisplat.data.converters import machinery
+from unisplat.data.converters.machinery import scene_slug
 from unisplat.data.converters.clips import pose_overlap, tracks_overlap, window_starts
 from unisplat.data.datamodule import MultiViewDataModule
 from unisplat.data.shards import index_urls, iter_samples
@@ -28,6 +30,12 @@ def three_scenes(root: Path) -> Path:
 
 def tar_bytes(split_dir: Path) -> dict[str, bytes]:
     return {url: Path(url).read_bytes() for url in index_urls(split_dir)}
+
+
+def test_scene_names_become_safe_distinct_keys():
+    assert scene_slug("room_0") == "room_0"
+    odd = [scene_slug(n) for n in ("-my scene.v2", "_my scene v2", "my/scene.v2")]
+    assert len(set(odd)) == 3 and all(re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_-]*", s) for s in odd)
 
 
 def test_windows_cover_every_frame_and_end_on_the_last():
@@ -62,7 +70,7 @@ def test_scenes_are_written_resumably_and_a_killed_run_rerun_gives_the_same_set(
     assert clean["clips"] == 3 + 2 + 1 and clean["scenes"] == {"total": 3, "with_clips": 3, "resumed": 0, "beyond_limit": 0}
     reference = {Path(u).relative_to(tmp_path / "clean"): b for u, b in tar_bytes(tmp_path / "clean" / "train").items()}
 
-    real = frames_module.process_frame
+    real = machinery.process_frame
     calls = {"n": 0}
 
     def dies_midway(*args, **kwargs):

@@ -111,7 +111,7 @@ def load_format(name: str):
 
 def scene_slug(name: str) -> str:
     """A file- and key-safe version of a scene name (letters, digits, _ and -); altered names get a hash."""
-    slug = re.sub(r"[^A-Za-z0-9_-]+", "_", name).strip("_") or "scene"
+    slug = re.sub(r"[^A-Za-z0-9_-]+", "_", name).strip("_-") or "scene"  # keys start with a letter or digit
     if slug != name:
         slug = f"{slug}-{hashlib.sha1(name.encode()).hexdigest()[:8]}"
     return slug
