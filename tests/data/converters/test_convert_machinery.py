@@ -107,6 +107,9 @@ def test_limit_and_the_report_account_for_every_frame(tmp_path):
     assert full["frames"] == {"listed": 11, "in_clips": 9, "skipped": 0, "not_in_a_clip": 2}
     saved = json.loads((tmp_path / "full" / "train" / "convert_report.json").read_text())
     assert saved["frames"] == full["frames"] and saved["per_scene"][2]["frames_not_in_a_clip"] == 2
+    convert("transforms", src, tmp_path / "full", ConvertOptions(res=(16, 16), views=4, limit=1), progress=False)
+    on_disk = sorted(p.name for p in (tmp_path / "full" / "train").glob("*.tar"))
+    assert on_disk == sorted(Path(u).name for u in index_urls(tmp_path / "full" / "train")) == ["scene_0-train-000000.tar"]
 
 
 def test_the_cli_converts_with_a_progress_bar_and_inspect_validates_the_result(tmp_path, capsys):

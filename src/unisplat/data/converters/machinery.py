@@ -317,6 +317,10 @@ def _finish_split(
         )
     if options.split in EVALUATION_SPLITS:
         write_evaluation_index(split_dir, entries)
+    stale = re.compile(rf"^.+-{re.escape(options.split)}-\d{{6}}\.tar$")
+    for path in split_dir.iterdir():  # shards of scenes an earlier conversion held and this one does not
+        if stale.match(path.name) and path.name not in shards:
+            path.unlink()
     merged = {k: v for k, v in index.items() if k not in ("scene",)}
     merged.update(layout, shards=shards, shard_samples=counts, samples=sum(counts), source=src, split=options.split)
     write_index(split_dir, merged)
