@@ -68,5 +68,6 @@ COMPONENT_MODULES = (
     "unisplat.models.unisplat",
     "unisplat.losses",
     "unisplat.models.text",
-    "unisplat.data.teachers",
+    "unisplat.data.teachers.oracle",
+    "unisplat.data.teachers.vggt",
 )

@@ -160,3 +160,13 @@ def test_the_report_needs_teacher_fields_or_a_teacher(plane_set, tmp_path):
     write_set(tmp_path / "bare", "train", samples)
     with pytest.raises(SystemExit, match="no teacher geometry to score"):
         main(["data", "teach", "--report", str(tmp_path / "bare"), "--no-progress"])
+
+
+def test_teach_help_answers_without_importing_torch():
+    import subprocess
+    import sys
+
+    code = ("import sys; from unisplat.cli import main\ntry:\n    main(['data', 'teach', '--help'])\n"
+            "except SystemExit:\n    pass\nprint('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert "--teacher" in out and "--report" in out and out.strip().endswith("False")

@@ -39,9 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def teacher_kwargs(name: str, args: argparse.Namespace) -> dict[str, Any]:
     """Constructor arguments for teacher ``name`` from the options given; an option it does not take is an error."""
-    from unisplat.registry import TEACHERS
+    from unisplat.data.teachers import registered_teachers
 
-    params = inspect.signature(TEACHERS.get(name).__init__).parameters
+    params = inspect.signature(registered_teachers().get(name).__init__).parameters
     kwargs = {}
     for option, param in TEACHER_OPTIONS.items():
         value = getattr(args, option)
