@@ -112,3 +112,69 @@ def test_a_pkl_carrying_anything_but_plain_data_is_refused_without_running_it(tm
     assert not marker.exists()
     assert CATEGORIES["chair"] == 31
 
+
+def test_convert_writes_clips_with_boxes_occupancy_prompts_cameras_and_depth(tmp_path):
+    from unisplat.data.converters import ConvertOptions, convert
+    from unisplat.data.shards import index_urls, iter_samples, read_index
+
+    root, out = tmp_path / "release", tmp_path / "out"
+    root.mkdir()
+    write_release(root)
+    report = convert("embodiedscan", root, out, ConvertOptions(res=(12, 16), views=3, split="val"), progress=False)
+    assert report["clips"] == 2 and report["format_counts"] == {
+        "box_class_not_in_list": 2, "grounding_scan_not_in_pkl": 1, "grounding_target_not_in_pkl": 1,
+        "scan_without_occupancy_files": 1,
+    }  # fmt: skip
+    index = read_index(out / "val")
+    assert index["classes"] == list(DETECTION_CLASSES) and index["occupancy_classes"] == list(OCCUPANCY_CLASSES)
+    assert index["occupancy_grid"]["origin"] == [-3.2, -3.2, -0.78]
+    samples = {s["meta"]["sample_idx"]: s for s in iter_samples(index_urls(out / "val"), num_classes=len(DETECTION_CLASSES))}
+    assert samples.keys() == {"scannet/scene0000_00", "matterport3d/bldg/region0"}
+    for sample in samples.values():
+        assert sample["meta"]["images"] == [0, 2, 4]  # EmbodiedScan's ordered rule: step (6 - 1) // 2
+        expected = np.stack([np.linalg.inv(AXIS_ALIGN @ cam2global(i)) for i in (0, 2, 4)])
+        np.testing.assert_allclose(sample["cams"], expected, atol=1e-5)
+        np.testing.assert_allclose(sample["depth"], 2.5, rtol=1e-3)  # 2500 / 1000 and 10000 / 4000
+        assert sample["boxes"][:, 9].tolist() == [49, DETECTION_CLASSES.index("table") + 1, DETECTION_CLASSES.index("bed") + 1]
+        assert sample["meta"]["visible_boxes"] == [1]  # images 0, 2, 4 see bbox id 1 only (odd ones see 0 too)
+    scannet = samples["scannet/scene0000_00"]
+    assert "occ" not in samples["matterport3d/bldg/region0"] and scannet["occ"].dtype == np.int16
+    assert {tuple(r[:3]): int(r[3]) for r in scannet["occ"] if r[3] != 255}[(5, 6, 3)] == OCCUPANCY_CLASSES.index("chair") + 1
+    assert [p["target"] for p in scannet["refer"]] == [0, [1, 2]]
+
+
+def test_the_cli_converts_training_clips_as_seeded_draws(tmp_path, capsys):
+    from unisplat.cli import main
+    from unisplat.data.shards import index_urls, iter_samples
+
+    root = tmp_path / "release"
+    root.mkdir()
+    write_release(root)
+    (root / "embodiedscan_infos_val.pkl").rename(root / "embodiedscan_infos_train.pkl")
+    main(["data", "convert", "embodiedscan", str(root), "--out", str(tmp_path / "out"), "--views", "3",
+          "--res", "12", "16", "--no-progress"])  # fmt: skip
+    assert "converted 4 clips of 3 views at 12x16" in capsys.readouterr().out  # 6 // 3 draws per scan
+    samples = list(iter_samples(index_urls(tmp_path / "out" / "train"), num_classes=len(DETECTION_CLASSES)))
+    for s in samples:
+        ids = s["meta"]["images"]
+        assert len(set(ids)) == 3 and ids == sorted(ids) and "refer" in s
+    with pytest.raises(SystemExit):
+        main(["data", "convert", "embodiedscan", str(root), "--out", str(tmp_path / "x"), "--depth-scale", "0.001"])
+    assert "depth shift" in capsys.readouterr().err
+
+
+def test_schema_takes_ignored_occupancy_voxels_and_multi_target_prompts():
+    from conftest import plane_sample
+
+    from unisplat.data.schema import SampleError, validate_sample
+
+    sample = plane_sample()
+    sample["occ"] = np.array([[1, 2, 3, 4], [0, 0, 0, 255]], np.int16)
+    sample["refer"] = [{"text": "the two", "target": [0, 1], "distractors": 0, "anchors": []}]
+    validate_sample(sample, "test")
+    sample["refer"] = [{"text": "the two", "target": [0, 2], "distractors": 0}]
+    with pytest.raises(SampleError, match="non-empty list"):
+        validate_sample(sample, "test")
+    sample["refer"], sample["occ"] = [], np.array([[0, 0, 0, 254]], np.int16)
+    with pytest.raises(SampleError, match="or 255"):
+        validate_sample(sample, "test")

@@ -26,6 +26,7 @@ OPTIONAL_FIELDS = ("depth", "label", "teacher", "boxes", "occ", "refer")
 REQUIRED_FIELDS = ("meta", "rgb", "cams", "K")
 _RGB_FILE = re.compile(r"^rgb\.(\d+)\.(png|jpg|jpeg)$")
 _ROTATION_TOL = 1e-3
+OCC_IGNORE = 255  # occupancy label of voxels that are not scored (unmapped classes, unseen voxels)
 
 
 class SampleError(ValueError):
@@ -158,25 +159,29 @@ def _check_annotations(sample: dict, num_classes: int, fail) -> None:
             fail("boxes", f"expected sizes >= 0 and integer class ids in [1, {num_classes}] in column 9")
     if "occ" in sample:
         occ = _check_array(sample["occ"], "occ", np.int16, (None, 4), fail)
-        if (occ[:, :3] < 0).any() or (occ[:, 3] < 0).any() or (occ[:, 3] > num_classes).any():
-            fail("occ", f"expected voxel indices >= 0 and labels in [0, {num_classes}]")
+        labels = occ[:, 3]
+        if (occ[:, :3] < 0).any() or (labels < 0).any() or ((labels > num_classes) & (labels != OCC_IGNORE)).any():
+            fail("occ", f"expected voxel indices >= 0 and labels in [0, {num_classes}] or {OCC_IGNORE} (ignored)")
     if "refer" in sample:
         refer = sample["refer"]
         n_boxes = len(sample["boxes"]) if "boxes" in sample else 0
         if not isinstance(refer, list):
             fail("refer", f"expected a list of prompts, got {type(refer).__name__}")
         for i, item in enumerate(refer):
+            target = item.get("target") if isinstance(item, dict) else None
+            targets = target if isinstance(target, list) and target else [target]
             ok = (
                 isinstance(item, dict)
                 and isinstance(item.get("text"), str)
-                and isinstance(item.get("target"), int)
+                and all(isinstance(t, int) and 0 <= t < n_boxes for t in targets)
                 and isinstance(item.get("distractors"), int)
+                and item["distractors"] >= 0
             )
-            if not ok or not 0 <= item["target"] < n_boxes or item["distractors"] < 0:
+            if not ok:
                 fail(
                     f"refer[{i}]",
-                    f'expected {{"text": str, "target": box index in [0, {n_boxes}), "distractors": int >= 0}}, '
-                    f"got {item!r}",
+                    f'expected {{"text": str, "target": box index in [0, {n_boxes}) or a non-empty list of them, '
+                    f'"distractors": int >= 0}}, got {item!r}',
                 )
 
 

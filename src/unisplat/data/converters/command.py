@@ -9,7 +9,10 @@ import sys
 import time
 from typing import Sequence
 
-FORMAT_HELP = "transforms (instant-ngp / nerfstudio transforms.json), colmap (sparse model + images)"
+FORMAT_HELP = (
+    "transforms (instant-ngp / nerfstudio transforms.json), colmap (sparse model + images), "
+    "embodiedscan (its data root: info pkl, posed images, occupancy, grounding json)"
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

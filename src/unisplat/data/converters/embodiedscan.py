@@ -27,9 +27,6 @@ What is read, and how EmbodiedScan itself reads it (``embodiedscan/datasets/embo
   ((n − 1) // (V − 1))-th image, the first V) for evaluation splits; for training, seeded draws of V images
   without replacement (its training pipeline draws with ``np.random.choice`` per epoch). Its configs use
   V = 20 train / 50 test for detection and grounding, 10 / 20 for occupancy.
-
-This module reads the release; ``unisplat data convert embodiedscan`` writes its clips as shard sets on the
-conversion machinery of ``data/converters`` (issue #12), wired once that machinery is on main.
 """
 
 from __future__ import annotations
@@ -41,13 +38,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from PIL import Image
 
-from unisplat.data.converters.embodiedscan_classes import DETECTION_CLASSES, OCCUPANCY_CLASSES
+from unisplat.data.converters.embodiedscan_classes import DETECTION_CLASSES, DETECTION_SPLITS, OCCUPANCY_CLASSES
+from unisplat.data.converters.source import FormatError, Frame, Scene
 from unisplat.safeload import load_plain_pickle
 
 CLASSES = DETECTION_CLASSES  # the shard set's class list (box class ids); occupancy has its own, in index.json
 INFO_FILE = "embodiedscan_infos_{split}.pkl"
 GROUNDING_FILE = "embodiedscan_{split}_vg.json"
+EVALUATION_SPLITS = ("val", "test")
+DEPTH_CAMERA_DIFFERS = "depth_camera_differs"
 
 OCC_GRID_SHAPE = (40, 40, 16)
 OCC_VOXEL = 0.16
@@ -57,7 +58,7 @@ DEPTH_SHIFT = {"matterport3d": 4000.0}
 DEFAULT_DEPTH_SHIFT = 1000.0
 
 
-class EmbodiedScanError(ValueError):
+class EmbodiedScanError(FormatError):
     """A file of the release is missing a required key or holds something else than expected; names both."""
 
 
@@ -276,6 +277,101 @@ def read_grounding(path: Path, scans: dict[str, Scan]) -> tuple[dict[str, list[d
     return prompts, skipped
 
 
+def index_meta() -> dict:
+    """What the shard set's ``index.json`` records beside the box class list."""
+    return {
+        "occupancy_classes": list(OCCUPANCY_CLASSES),
+        "class_splits": {k: list(v) for k, v in DETECTION_SPLITS.items()},
+        "occupancy_grid": {"shape": list(OCC_GRID_SHAPE), "voxel": OCC_VOXEL, "origin": list(OCC_ORIGIN),
+                           "empty": 0, "ignore": OCC_IGNORE},
+        "world": "EmbodiedScan's gravity-aligned frame (axis_align_matrix applied)",
+        "boxes_format": "centre xyz, size xyz, euler ZXY (R = Rz Rx Ry), class id (DETECTION_CLASSES)",
+    }  # fmt: skip
+
+
+def _depth_usable(image: ScanImage) -> bool:
+    """Whether the depth image sees through the colour camera (its K scaled to the colour size matches)."""
+    if image.depth_path is None or not image.depth_path.is_file() or not image.img_path.is_file():
+        return image.depth_path is not None  # missing files: the machinery reports them
+    with Image.open(image.img_path) as rgb, Image.open(image.depth_path) as depth:
+        (W, H), (w, h) = rgb.size, depth.size
+    scaled = np.diag([W / w, H / h, 1.0]) @ image.depth_K
+    return bool(np.allclose(scaled, image.K, rtol=0.01, atol=0.01 * max(W, H)))
+
+
+def clip_scenes(scan: Scan, root: Path, views: int, ordered: bool, seed: int, prompts: list[dict],
+                occupancy: tuple[np.ndarray, list[np.ndarray]] | None) -> list[Scene]:
+    """The clips of a scan as one-clip :class:`Scene` s: frames in order, boxes / occupancy / prompts as fields."""
+    n = len(scan.images)
+    if ordered:
+        draws = [select_views(n, views, True)]
+    else:
+        rng = np.random.default_rng([seed, *scan.sample_idx.encode()])
+        draws = [select_views(n, views, False, rng) for _ in range(max(1, n // views))]
+    scenes = []
+    for c, ids in enumerate(d for d in draws if d):
+        frames, notes = [], []
+        for i in ids:
+            image = scan.images[i]
+            depth_ok = _depth_usable(image)
+            if not depth_ok and image.depth_path is not None:
+                notes.append(DEPTH_CAMERA_DIFFERS)
+            frames.append(Frame(
+                id=image.img_path.name, image=image.img_path, w2c=image.w2c, K=image.K,
+                depth=image.depth_path if depth_ok else None, depth_scale=1.0 / scan.depth_shift,
+            ))  # fmt: skip
+        visible = set().union(*(set(scan.images[i].visible_ids.tolist()) for i in ids))
+        fields: dict[str, Any] = {"boxes": scan.boxes, "refer": prompts}
+        if occupancy is not None:
+            fields["occ"] = clip_occupancy(*occupancy, ids)
+        meta = {"sample_idx": scan.sample_idx, "images": [int(i) for i in ids], "depth_shift": scan.depth_shift,
+                "visible_boxes": [k for k, b in enumerate(scan.bbox_ids.tolist()) if b in visible]}
+        scenes.append(Scene(
+            name=f"{scan.sample_idx}/clip{c}", source=str(root), frames=frames, notes=sorted(set(notes)),
+            dataset=f"embodiedscan/{scan.dataset}", fields=fields, meta=meta,
+        ))  # fmt: skip
+    return scenes
+
+
+def read_scenes(src: Path, split: str, depth_scale: float | None, views: int = 20, seed: int = 0) -> list[Scene]:
+    """Every scan of ``<src>/embodiedscan_infos_<split>.pkl`` as clips of ``views`` images (module docstring).
+
+    ``src`` is EmbodiedScan's data root: the info pkl, the optional ``embodiedscan_<split>_vg.json`` and the
+    dataset folders its paths name. ``depth_scale`` must be None: the depth shift is EmbodiedScan's.
+    """
+    if depth_scale is not None:
+        raise FormatError("embodiedscan: --depth-scale does not apply (depth shift 4000 Matterport3D / 1000 others)")
+    src = Path(src)
+    info_path = src / INFO_FILE.format(split=split)
+    if not info_path.is_file():
+        raise FormatError(f"embodiedscan: {info_path}: no such file (EmbodiedScan's info pkl for split {split!r})")
+    categories, data_list = read_info(info_path)
+    label_map = class_mapping(categories, DETECTION_CLASSES, f"{info_path}: metainfo.categories")
+    occ_map = class_mapping(categories, OCCUPANCY_CLASSES, f"{info_path}: metainfo.categories")
+    scans = {}
+    for n, item in enumerate(data_list):
+        scan = parse_scan(item, src, label_map, f"{info_path}: data_list[{n}]")
+        scans[scan.sample_idx] = scan
+    vg_path = src / GROUNDING_FILE.format(split=split)
+    prompts, skipped = read_grounding(vg_path, scans) if vg_path.is_file() else ({}, Counter())
+    scenes, counts = [], Counter({f"grounding_{k}": v for k, v in skipped.items()})
+    for scan in scans.values():
+        paths = occupancy_paths(src, scan.sample_idx)
+        occupancy = None
+        if paths is not None and paths[0].is_file() and paths[1].is_file():
+            occupancy = read_occupancy(*paths, len(scan.images), occ_map)
+        elif paths is not None:
+            counts["scan_without_occupancy_files"] += 1
+        clips = clip_scenes(scan, src, views, split in EVALUATION_SPLITS, seed, prompts.get(scan.sample_idx, []), occupancy)
+        counts.update(scan.dropped)
+        if not clips:
+            counts["scan_fewer_images_than_views"] += 1
+        scenes += clips
+    if scenes:
+        scenes[0].counts.update(counts)  # the conversion's totals, reported once
+    return scenes
+
+
 __all__ = [
     "CLASSES",
     "DEFAULT_DEPTH_SHIFT",
@@ -290,7 +386,9 @@ __all__ = [
     "clip_occupancy",
     "depth_shift",
     "occupancy_paths",
+    "index_meta",
     "parse_scan",
+    "read_scenes",
     "read_grounding",
     "read_info",
     "read_occupancy",

@@ -1,6 +1,8 @@
 """The conversion machinery (DESIGN §4.3): format scenes -> clips -> shards, resumable per scene.
 
-A format is a module with ``read_scenes(src, split, depth_scale) -> list[Scene]`` (see ``source.py``);
+A format is a module with ``read_scenes(src, split, depth_scale) -> list[Scene]`` (see ``source.py``;
+a format that picks its own clip frames also takes ``views``, and may set ``CLASSES``, its class list, and
+``index_meta()``, extra ``index.json`` entries);
 :data:`FORMATS` names them. :func:`convert` does the rest for every format:
 
 - frames are read and cropped/resized in order (worker threads with ``workers > 1``); bad ones are
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib
+import inspect
 import json
 import logging
 import os
@@ -46,6 +49,7 @@ CONVERTER_VERSION = "unisplat-convert-1"
 FORMATS = {
     "transforms": "unisplat.data.converters.transforms",
     "colmap": "unisplat.data.converters.colmap",
+    "embodiedscan": "unisplat.data.converters.embodiedscan",
 }
 EVALUATION_SPLITS = ("val", "test")
 REPORT_FILE = "convert_report.json"
@@ -160,6 +164,8 @@ def _sample(scene: Scene, key: str, clip: list[ViewData]) -> dict:
     }  # fmt: skip
     if all(v.depth is not None for v in clip):
         sample["depth"] = np.stack([v.depth for v in clip]).astype(np.float16)
+    sample["meta"].update(scene.meta)
+    sample.update(scene.fields)
     return sample
 
 
@@ -184,8 +190,10 @@ def _clips(views: Iterator[ViewData], n: int, size: int, budget: int | None) -> 
 class _SceneJob:
     """Convert one scene into ``folder`` (a shard set) and close it with ``scene_report.json``."""
 
-    def __init__(self, scene: Scene, folder: Path, options: ConvertOptions, budget: int | None, reader, progress):
+    def __init__(self, scene: Scene, folder: Path, options: ConvertOptions, budget: int | None, reader, progress,
+                 classes=CLASSES, index_meta: dict | None = None):
         self.scene, self.folder, self.options, self.budget = scene, folder, options, budget
+        self.classes, self.index_meta = list(classes), dict(index_meta or {})
         self.reader, self.progress = reader, progress
         self.skipped: list[FrameSkip] = list(scene.skipped)
         self.conventions: Counter[str] = Counter()
@@ -213,8 +221,9 @@ class _SceneJob:
             for clip in _clips(self._views(), len(self.scene.frames), opts.views, self.budget):
                 key = f"{slug}_{clips:05d}"
                 if writer is None:
-                    meta = {"dataset": self.scene.dataset, "converter": CONVERTER_VERSION, "scene": self.scene.name}
-                    writer = ShardWriter(self.folder, opts.split, opts.samples_per_shard, meta=meta, classes=CLASSES)
+                    meta = {"dataset": self.scene.dataset, "converter": CONVERTER_VERSION, "scene": self.scene.name,
+                            **self.index_meta}
+                    writer = ShardWriter(self.folder, opts.split, opts.samples_per_shard, meta=meta, classes=self.classes)
                     writer.__enter__()
                 writer.write(_sample(self.scene, key, clip))
                 self.used.update(v.id for v in clip)
@@ -236,7 +245,7 @@ class _SceneJob:
             "budget": self.budget, "clips": clips, "frames_listed": len(self.scene.frames) + len(self.scene.skipped),
             "frames_in_clips": len(self.used), "frames_not_in_a_clip": unused,
             "skipped": [asdict(s) for s in self.skipped], "conventions": dict(self.conventions),
-            "notes": list(self.scene.notes), "evaluation": entries, "overlap_sources": dict(sources), "index": index,
+            "notes": list(self.scene.notes), "format_counts": dict(self.scene.counts), "evaluation": entries, "overlap_sources": dict(sources), "index": index,
         }  # fmt: skip
         write_text_atomic(self.folder / SCENE_REPORT, json.dumps(report, indent=1, sort_keys=True))
         return report
@@ -296,6 +305,7 @@ def _finish_split(
                    "skipped": sum(skipped.values()), NOT_IN_A_CLIP: not_in_clip},
         "skipped_by_reason": dict(sorted(skipped.items())), "conventions": dict(sorted(conventions.items())),
         "notes": notes,
+        "format_counts": dict(sum((Counter(r.get("format_counts", {})) for r in reports), Counter())),
         "per_scene": [{k: r[k] for k in ("scene", "slug", "clips", "frames_listed", "frames_in_clips",
                                           "frames_not_in_a_clip", "skipped", "conventions", "notes")}
                       for r in reports],
@@ -338,7 +348,8 @@ def convert(fmt: str, src: str | Path, out: str | Path, options: ConvertOptions 
 
     module = load_format(fmt)
     src = Path(src)
-    scenes = module.read_scenes(src, options.split, options.depth_scale)
+    extra = {"views": options.views} if "views" in inspect.signature(module.read_scenes).parameters else {}
+    scenes = module.read_scenes(src, options.split, options.depth_scale, **extra)
     if not scenes:
         raise ValueError(f"convert: {src} holds no {fmt} scene")
     names = Counter(scene_slug(s.name) for s in scenes)
@@ -363,7 +374,8 @@ def convert(fmt: str, src: str | Path, out: str | Path, options: ConvertOptions 
                 report["resumed"] = True
                 bar.update(len(scene.frames))
             else:
-                report = _SceneJob(scene, folder, options, budget, reader, bar).run()
+                report = _SceneJob(scene, folder, options, budget, reader, bar, getattr(module, "CLASSES", CLASSES),
+                                   module.index_meta() if hasattr(module, "index_meta") else None).run()
             made += report["clips"]
             reports.append(report)
     finally:

@@ -109,6 +109,9 @@ class Scene:
         skipped: frames refused by the format (with reasons).
         notes: conventions applied to this scene, for the report (e.g. "applied_transform undone").
         dataset: the samples' ``meta.dataset``; empty = the format's name.
+        fields: extra sample fields every clip of the scene carries (e.g. ``boxes``, ``occ``, ``refer``).
+        meta: entries merged into every clip's ``meta`` json.
+        counts: what the format dropped or refused, by reason, summed into the report's ``format_counts``.
     """
 
     name: str
@@ -117,6 +120,9 @@ class Scene:
     skipped: list[FrameSkip] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     dataset: str = ""
+    fields: dict = field(default_factory=dict)
+    meta: dict = field(default_factory=dict)
+    counts: dict[str, int] = field(default_factory=dict)
 
 
 def natural_key(text: str) -> list:
