@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from conftest import plane_sample
 from embodiedscan_fixture import AXIS_ALIGN, CATEGORIES, cam2global, write_release, write_unsafe_pkl
 
 from unisplat.data.converters.embodiedscan import (
@@ -20,6 +21,7 @@ from unisplat.data.converters.embodiedscan import (
     select_views,
 )
 from unisplat.data.converters.embodiedscan_classes import DETECTION_CLASSES, DETECTION_SPLITS, OCCUPANCY_CLASSES
+from unisplat.data.schema import SampleError, validate_sample
 from unisplat.metrics import OccupancyMetric, occupancy_grid
 from unisplat.safeload import UnsafeFileError
 
@@ -164,10 +166,6 @@ def test_the_cli_converts_training_clips_as_seeded_draws(tmp_path, capsys):
 
 
 def test_schema_takes_ignored_occupancy_voxels_and_multi_target_prompts():
-    from conftest import plane_sample
-
-    from unisplat.data.schema import SampleError, validate_sample
-
     sample = plane_sample()
     sample["occ"] = np.array([[1, 2, 3, 4], [0, 0, 0, 255]], np.int16)
     sample["refer"] = [{"text": "the two", "target": [0, 1], "distractors": 0, "anchors": []}]
