@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 from typing import Any, Callable
 
 import torch
@@ -58,6 +59,26 @@ class SafeCheckpointIO(TorchCheckpointIO):
         return load_torch_file(path, map_location, trust=trust, trust_hint=TRUST_HINT)
 
 
+def find_last_checkpoint(trainer: Any) -> Path | None:
+    """The newest ``last*.ckpt`` this trainer's configuration writes, across the logger's earlier versions.
+
+    Lightning looks for ``--ckpt_path last`` only in the *new* run's checkpoint folder, which a versioned
+    logger (CSVLogger, TensorBoard) has just made empty, so a restarted run silently began from scratch.
+    This searches the ``ModelCheckpoint`` ``dirpath`` when one is set, else ``<logger root>/*/checkpoints``
+    (every version of the run), else ``<default_root_dir>/checkpoints``.
+    """
+    folders: list[Path] = [Path(cb.dirpath) for cb in trainer.checkpoint_callbacks if cb.dirpath]
+    if not folders:
+        logger = trainer.logger
+        root = getattr(logger, "root_dir", None) if logger is not None else None
+        if root is not None:
+            folders = [p for p in Path(root).glob("*/checkpoints") if p.is_dir()]
+        else:
+            folders = [Path(trainer.default_root_dir) / "checkpoints"]
+    found = [p for folder in folders for p in folder.glob("last*.ckpt") if p.is_file()]
+    return max(found, key=lambda p: p.stat().st_mtime) if found else None
+
+
 def install_safe_checkpoint_io(trainer: Any) -> None:
     """Put :class:`SafeCheckpointIO` on ``trainer.strategy`` unless the user configured their own checkpoint IO."""
     from lightning.pytorch.plugins.io.wrapper import _WrappingCheckpointIO
@@ -71,4 +92,4 @@ def install_safe_checkpoint_io(trainer: Any) -> None:
         strategy.checkpoint_io = SafeCheckpointIO()
 
 
-__all__ = ["SafeCheckpointIO", "TRUST_HINT", "install_safe_checkpoint_io"]
+__all__ = ["SafeCheckpointIO", "TRUST_HINT", "find_last_checkpoint", "install_safe_checkpoint_io"]

@@ -59,6 +59,14 @@ def make_cli(argv: Sequence[str], run: bool = True):
         importlib.import_module(name)
 
     class UniSplatCLI(LightningCLI):
+        def add_arguments_to_parser(self, parser) -> None:
+            from unisplat.callbacks.nonfinite import NonFiniteGuard
+            from unisplat.callbacks.resume import ResumeState
+
+            # On every run: NaN/Inf steps skipped (--nonfinite_guard.max_consecutive), RNG streams in checkpoints.
+            parser.add_lightning_class_args(NonFiniteGuard, "nonfinite_guard")
+            parser.add_lightning_class_args(ResumeState, "resume_state")
+
         def _parse_ckpt_path(self) -> None:
             _check_ckpt_path(self)
 
@@ -68,6 +76,9 @@ def make_cli(argv: Sequence[str], run: bool = True):
             trainer = super().instantiate_trainer(**kwargs)
             install_safe_checkpoint_io(trainer)  # --ckpt_path loads without running code; atomic last.ckpt
             return trainer
+
+        def before_fit(self) -> None:
+            _resolve_last(self.config_init["fit"], self.trainer)
 
         def after_fit(self) -> None:
             _print_fit_summary(self.trainer, self.config)
@@ -118,6 +129,22 @@ def _check_ckpt_path(cli) -> None:
     except SystemExit:
         sys.stderr.write(f"Parsing the hyper-parameters of --ckpt_path {ckpt_path} failed\n")
         raise
+
+
+def _resolve_last(config, trainer) -> None:
+    """``--ckpt_path last``: the newest last.ckpt of this run's earlier versions (or from scratch, said clearly)."""
+    if config.get("ckpt_path") != "last":
+        return
+    from lightning.pytorch.utilities import rank_zero_info
+
+    from unisplat.checkpoint_io import find_last_checkpoint
+
+    found = find_last_checkpoint(trainer)
+    config["ckpt_path"] = str(found) if found is not None else None
+    if found is None:
+        rank_zero_info("--ckpt_path last: no last.ckpt from an earlier run of this configuration; starting from scratch")
+    else:
+        rank_zero_info(f"--ckpt_path last: resuming from {found}")
 
 
 def _print_fit_summary(trainer, config) -> None:
