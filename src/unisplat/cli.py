@@ -60,12 +60,14 @@ def make_cli(argv: Sequence[str], run: bool = True):
 
     class UniSplatCLI(LightningCLI):
         def add_arguments_to_parser(self, parser) -> None:
+            from unisplat.callbacks.config_check import ConfigCheck
             from unisplat.callbacks.nonfinite import NonFiniteGuard
             from unisplat.callbacks.resume import ResumeState
 
             # On every run: NaN/Inf steps skipped (--nonfinite_guard.max_consecutive), RNG streams in checkpoints.
             parser.add_lightning_class_args(NonFiniteGuard, "nonfinite_guard")
             parser.add_lightning_class_args(ResumeState, "resume_state")
+            parser.add_lightning_class_args(ConfigCheck, "config_check")  # settings that must agree, before any step
 
         def _parse_ckpt_path(self) -> None:
             _check_ckpt_path(self)
