@@ -6,8 +6,8 @@ The timm comparison backbone (optional ``timm``) is :mod:`unisplat.tasks.downstr
 from unisplat.tasks.downstream.backbone import Backbone, BackboneFeatures, UniSplatBackbone
 from unisplat.tasks.downstream.base import DownstreamTask
 from unisplat.tasks.downstream.depth import DepthTask
-from unisplat.tasks.downstream.heads import DPTDepthHead, LinearDepthHead, LinearSegmentationHead
-from unisplat.tasks.downstream.losses import DepthLoss, SegmentationLoss
+from unisplat.tasks.downstream.heads import DownstreamHead, DPTDepthHead, LinearDepthHead, LinearSegmentationHead
+from unisplat.tasks.downstream.losses import DepthLoss, DownstreamLoss, SegmentationLoss
 from unisplat.tasks.downstream.segmentation import SegmentationTask
 
 __all__ = [
@@ -16,6 +16,8 @@ __all__ = [
     "DPTDepthHead",
     "DepthLoss",
     "DepthTask",
+    "DownstreamHead",
+    "DownstreamLoss",
     "DownstreamTask",
     "LinearDepthHead",
     "LinearSegmentationHead",

@@ -29,6 +29,8 @@ from torch import Tensor, nn
 from unisplat.export.encoder import CHECKPOINT_KEY, encoder_config
 from unisplat.metrics import semantic_reconstruction_table, write_results
 from unisplat.tasks.downstream.backbone import Backbone
+from unisplat.tasks.downstream.heads import DownstreamHead
+from unisplat.tasks.downstream.losses import DownstreamLoss
 from unisplat.tasks.eval_results import git_revision
 from unisplat.tasks.pretrain import warmup_cosine
 from unisplat.types import Batch
@@ -67,8 +69,8 @@ class DownstreamTask(L.LightningModule, abc.ABC):
     def __init__(
         self,
         backbone: Backbone,
-        head: Callable[[list[int]], nn.Module],
-        loss: nn.Module,
+        head: Callable[[list[int]], DownstreamHead],
+        loss: DownstreamLoss,
         pretrained: str | None = None,
         freeze: FreezeKind = "encoder",
         lr: float = 1e-4,

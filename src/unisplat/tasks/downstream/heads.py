@@ -27,6 +27,11 @@ from unisplat.tasks.downstream.backbone import BackboneFeatures
 MAX_LOG_DEPTH = 10.0  # |log-depth residual| is clamped here (keeps exp finite)
 
 
+class DownstreamHead(nn.Module):
+    """Base of the downstream heads: ``Head(in_dims, **init_args)``, ``forward(features, image_hw)`` -> per-view
+    prediction ``[b, v, ...]`` at ``image_hw`` (what the task's loss and metrics read)."""
+
+
 def _token_map(tokens: Float[Tensor, "b v p c"], grid_hw: tuple[int, int]) -> Float[Tensor, "bv c gh gw"]:
     b, v, p, c = tokens.shape
     if p != grid_hw[0] * grid_hw[1]:
@@ -46,7 +51,7 @@ def _depth_from_log(x: Tensor, init_depth: float) -> Tensor:
     return init_depth * torch.exp(x.float().clamp(-MAX_LOG_DEPTH, MAX_LOG_DEPTH))
 
 
-class DPTDepthHead(nn.Module):
+class DPTDepthHead(DownstreamHead):
     """Dense depth from 1–4 backbone layers (shallow first), DPT style.
 
     Args:
@@ -103,7 +108,7 @@ class DPTDepthHead(nn.Module):
         return _depth_from_log(x, self.init_depth).reshape(b, v, *image_hw)
 
 
-class _LinearProbe(nn.Module):
+class _LinearProbe(DownstreamHead):
     def __init__(self, in_dims: Sequence[int], out_channels: int, layer: int) -> None:
         super().__init__()
         if not -len(in_dims) <= layer < len(in_dims):
@@ -160,4 +165,4 @@ class LinearSegmentationHead(_LinearProbe):
         return self.logits(features, image_hw)
 
 
-__all__ = ["DPTDepthHead", "LinearDepthHead", "LinearSegmentationHead"]
+__all__ = ["DownstreamHead", "DPTDepthHead", "LinearDepthHead", "LinearSegmentationHead"]

@@ -18,6 +18,11 @@ from torch import Tensor, nn
 from unisplat.types import Batch
 
 
+class DownstreamLoss(nn.Module):
+    """Base of the downstream losses: ``forward(prediction, batch) -> (scalar, logs)``; logs are named
+    ``loss/<term>`` and include ``loss/total``."""
+
+
 def _valid_depth(gt: Tensor) -> Tensor:
     return (gt > 0) & gt.isfinite()
 
@@ -56,7 +61,7 @@ def gradient_matching_loss(
     return torch.stack(terms).mean() if terms else pred.sum() * 0
 
 
-class DepthLoss(nn.Module):
+class DepthLoss(DownstreamLoss):
     """λ_si·L_si + λ_grad·L_grad against ``batch.depth`` (0 = invalid).
 
     Args:
@@ -96,7 +101,7 @@ class DepthLoss(nn.Module):
         return loss, logs
 
 
-class SegmentationLoss(nn.Module):
+class SegmentationLoss(DownstreamLoss):
     """Cross-entropy of class logits against ``batch.labels`` (k ≥ 1 is channel k − 1; 0 is ignored).
 
     Args:
@@ -126,4 +131,4 @@ class SegmentationLoss(nn.Module):
         return loss, {"loss/ce": loss.detach(), "loss/total": loss.detach()}
 
 
-__all__ = ["DepthLoss", "SegmentationLoss", "gradient_matching_loss", "scale_invariant_log_loss"]
+__all__ = ["DepthLoss", "DownstreamLoss", "SegmentationLoss", "gradient_matching_loss", "scale_invariant_log_loss"]
