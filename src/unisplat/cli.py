@@ -162,7 +162,11 @@ def _print_fit_summary(trainer, config) -> None:
         path = getattr(cb, "recording_path", None)
         if path:
             lines.append(f"recording  : {path}   (view with: rerun {path})")
-    if ckpt:
+    if ckpt and hasattr(trainer.lightning_module, "load_downstream"):  # a downstream task tests with its own config
+        sub = config.get("subcommand")
+        configs = " ".join(f"--config {c}" for c in (config.get(f"{sub}.config" if sub else "config") or []))
+        lines.append(f"evaluate   : unisplat test {configs or '--config CFG.yaml'} --ckpt_path {ckpt}")
+    elif ckpt:
         lines.append(f"evaluate   : unisplat test --config configs/eval/synth.yaml --model.checkpoint {ckpt}")
     print("\n".join(lines), flush=True)
 

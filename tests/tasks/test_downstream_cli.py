@@ -28,7 +28,7 @@ def _args(tmp_path: Path, config: str) -> list[str]:
     ]  # fmt: skip
 
 
-def test_fit_from_a_pretraining_checkpoint_test_reload_and_export(tmp_path):
+def test_fit_from_a_pretraining_checkpoint_test_reload_and_export(tmp_path, capsys):
     with torch.device("cpu"):
         cli = make_cli(_args(tmp_path, "depth_tiny.yaml"), run=False)
     config = cli.model.backbone.model.config
@@ -39,6 +39,8 @@ def test_fit_from_a_pretraining_checkpoint_test_reload_and_export(tmp_path):
 
     main(["fit", *_args(tmp_path, "depth_tiny.yaml"), f"--model.pretrained={tmp_path / 'pre.ckpt'}"])
     last = next((tmp_path / "logs").rglob("last.ckpt"))
+    summary = capsys.readouterr().out
+    assert f"unisplat test --config {CONFIGS / 'depth_tiny.yaml'} --ckpt_path {last}" in summary, summary
     (tmp_path / "pre.ckpt").unlink()  # reloading and testing need only the downstream checkpoint
     task = DepthTask.load_downstream(str(last))
     assert task.hparams.pretrained == str(tmp_path / "pre.ckpt") and task.hparams.freeze == "encoder"
