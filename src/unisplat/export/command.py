@@ -12,20 +12,20 @@ import os
 from pathlib import Path
 from typing import Sequence
 
-import torch
-
 from unisplat.export.encoder import CHECKPOINT_KEY, save_encoder
 from unisplat.models.encoder import MultiViewEncoder
 
 
 def read_checkpoint(path: str | os.PathLike, who: str) -> dict:
-    """A Lightning checkpoint loaded without running code (``weights_only=True``); errors name the file."""
+    """A Lightning checkpoint loaded without running code (:mod:`unisplat.safeload`); errors name the file."""
+    from unisplat.safeload import UnsafeFileError, load_torch_file
+
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{who}: no checkpoint file at {str(path)!r}")
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-    except Exception as err:  # torch raises several types for a file that is not a weights-only checkpoint
-        raise ValueError(f"{who}: {str(path)!r} is not a loadable torch checkpoint ({type(err).__name__}: {err})") from None
+        ckpt = load_torch_file(path, map_location="cpu")
+    except (ValueError, UnsafeFileError) as err:
+        raise ValueError(f"{who}: {str(path)!r} is not a loadable torch checkpoint ({err})") from None
     if not isinstance(ckpt, dict) or not isinstance(ckpt.get("state_dict"), dict):
         raise ValueError(f"{who}: {str(path)!r} is not a Lightning checkpoint (no 'state_dict')")
     return ckpt

@@ -8,7 +8,6 @@ images are normalised with the model's own mean / std (its ``pretrained_cfg``). 
 
 from __future__ import annotations
 
-import os
 from typing import Any, Sequence
 
 import torch
@@ -24,23 +23,6 @@ def _timm():
     except ImportError:
         raise ImportError("TimmBackbone needs the optional 'timm' package: pip install 'unisplat[probes]'") from None
     return timm
-
-
-def _read_weights(path: str) -> dict[str, Tensor]:
-    """A state dict from ``.safetensors`` or a weights-only torch file (``model`` / ``state_dict`` unwrapped)."""
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"TimmBackbone: no weights file at {path!r}")
-    if path.endswith(".safetensors"):
-        from safetensors.torch import load_file
-
-        return load_file(path)
-    obj = torch.load(path, map_location="cpu", weights_only=True)
-    for key in ("model", "state_dict", "module"):
-        if isinstance(obj, dict) and isinstance(obj.get(key), dict):
-            obj = obj[key]
-    if not isinstance(obj, dict):
-        raise ValueError(f"TimmBackbone: {path!r} does not hold a state dict")
-    return obj
 
 
 class TimmBackbone(Backbone):
@@ -78,7 +60,13 @@ class TimmBackbone(Backbone):
 
     def load_weights(self, path: str) -> None:
         """Load a local timm checkpoint (the classifier head is dropped); a shape mismatch names the key."""
-        state = {k: t for k, t in _read_weights(path).items() if not k.startswith("head.")}
+        from unisplat.safeload import load_state_dict
+
+        try:
+            weights = load_state_dict(path)
+        except FileNotFoundError:
+            raise FileNotFoundError(f"TimmBackbone: no weights file at {path!r} (backbone.weights)") from None
+        state = {k: t for k, t in weights.items() if not k.startswith("head.")}
         own = self.model.state_dict()
         if "pos_embed" in state and state["pos_embed"].shape != own["pos_embed"].shape:
             from timm.layers import resample_abs_pos_embed
