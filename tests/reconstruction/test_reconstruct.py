@@ -256,3 +256,22 @@ def test_a_checkpoint_that_would_run_code_is_refused_not_loaded(tmp_path):
     with pytest.raises((UnsafeFileError, ValueError), match=r"evil\.ckpt"):  # refused, naming the file
         unisplat.load_model(evil)
     assert not marker.exists()
+
+
+def test_the_projects_own_converters_read_the_export_back_to_the_same_cameras(scene):
+    """Developer convert's COLMAP (pycolmap) and transforms.json readers, as ``unisplat data convert`` uses them."""
+    pytest.importorskip("pycolmap")
+    from unisplat.data.converters.colmap import read_model
+    from unisplat.data.converters.transforms import read_transforms
+
+    model, rec, out, photos = scene
+    viewmats, Ks, sizes = rec.original_cameras()
+    for scene_read in (read_model("s", out / "sparse" / "0", out / "images"), read_transforms(out / "transforms.json", "s")):
+        frames = {Path(f.image).name: f for f in scene_read.frames}
+        assert sorted(frames) == sorted(p.name for p in photos) and not scene_read.skipped
+        for i, photo in enumerate(photos):
+            f = frames[photo.name]
+            np.testing.assert_allclose(f.w2c, viewmats[i], atol=1e-9)
+            np.testing.assert_allclose(f.K, Ks[i], rtol=1e-9)
+            assert f.size in (None, sizes[i]) and Path(f.image).is_file()
+            assert f.distortion is None  # zero coefficients: read as a pinhole
