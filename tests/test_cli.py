@@ -25,8 +25,8 @@ def test_help_answers_quickly_without_heavy_imports():
 
 def test_list_names_every_registry_and_core_component():
     text = list_components()
-    for name in ("encoders", "heads", "renderers", "losses", "text_encoders", "vit_tiny_test", "vit_large",
-                 "gaussian_coarse", "camera", "torch", "builtin", "teachers", "oracle", "vggt"):
+    for name in ("encoders", "decoders", "heads", "renderers", "text_encoders", "vit_tiny_test", "vit_large",
+                 "multiview", "gaussian_coarse", "camera", "torch", "builtin", "teachers", "oracle", "vggt"):
         assert name in text, name
 
 

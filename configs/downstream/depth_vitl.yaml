@@ -40,16 +40,43 @@ model:
         model:                     # = configs/pretrain/paper_vitl.yaml's network
           class_path: unisplat.models.UniSplat
           init_args:
-            encoder: vit_large
             image_size: [256, 256]
-            gaussian_grid: [16, 16]
-            decoder_width: 512
-            decoder_depth: 8
-            decoder_heads: 8
-            sem_children: 10
-            app_children: 10
+            encoder:
+              class_path: unisplat.models.encoder.MultiViewEncoder
+              init_args:
+                embed_dim: 1024
+                depth: 24
+                num_heads: 16
+                patch_size: 16
+                gaussian_grid: [16, 16]
+                num_registers: 4
+                grad_checkpointing: true
+            decoder:
+              class_path: unisplat.models.decoder.MultiViewDecoder
+              init_args: {embed_dim: 512, depth: 8, num_heads: 8, grad_checkpointing: true}
+            camera_coarse:
+              class_path: unisplat.models.heads.camera.CameraHead
+              init_args: {trunk_depth: 4, iterations: 4}
+            gaussian_anchor:
+              class_path: unisplat.models.heads.gaussians.AnchorGaussianHead
+              init_args: {sem_dim: 64}
+            gaussian_sem:
+              class_path: unisplat.models.heads.gaussians.ChildGaussianHead
+              init_args: {children: 10}
+            gaussian_app:
+              class_path: unisplat.models.heads.gaussians.ChildGaussianHead
+              init_args: {children: 10}
+            point_head:
+              class_path: unisplat.models.heads.point.DPTPointHead
+              init_args: {features: 256}
+            enc_mask: random
+            enc_mask_ratio: 0.5
+            dec_mask: geometry
+            dec_mask_ratio: 0.5
+            coarse_to_fine: true
+            local_gaussian_skip: true
             teacher_sem_dim: 512
-            grad_checkpointing: true
+            init_depth: 2.5
     head:
       class_path: unisplat.tasks.downstream.DPTDepthHead
       init_args:

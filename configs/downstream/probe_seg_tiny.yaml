@@ -35,26 +35,46 @@ model:
         model:
           class_path: unisplat.models.UniSplat
           init_args:
-            encoder: vit_tiny_test
             image_size: [64, 64]
-            patch_size: 8
-            encoder_width: 96
-            encoder_depth: 4
-            encoder_heads: 4
-            num_registers: 2
-            gaussian_grid: [8, 8]
-            decoder_width: 96
-            decoder_depth: 2
-            decoder_heads: 4
-            camera_iterations: 2
-            camera_trunk_depth: 1
-            sem_children: 4
-            app_children: 4
-            camera_flow: true
-            sem_dim: 64
+            encoder:
+              class_path: unisplat.models.encoder.MultiViewEncoder
+              init_args:
+                embed_dim: 96
+                depth: 4
+                num_heads: 4
+                patch_size: 8
+                gaussian_grid: [8, 8]
+                num_registers: 2
+                grad_checkpointing: false
+            decoder:
+              class_path: unisplat.models.decoder.MultiViewDecoder
+              init_args: {embed_dim: 96, depth: 2, num_heads: 4, grad_checkpointing: false}
+            camera_coarse:
+              class_path: unisplat.models.heads.camera.CameraHead
+              init_args: {trunk_depth: 1, iterations: 2}
+            gaussian_anchor:
+              class_path: unisplat.models.heads.gaussians.AnchorGaussianHead
+              init_args: {sem_dim: 64}
+            gaussian_sem:
+              class_path: unisplat.models.heads.gaussians.ChildGaussianHead
+              init_args: {children: 4}
+            gaussian_app:
+              class_path: unisplat.models.heads.gaussians.ChildGaussianHead
+              init_args: {children: 4}
+            point_head:
+              class_path: unisplat.models.heads.point.DPTPointHead
+              init_args: {features: 32}
+            view_flow:
+              class_path: unisplat.models.heads.view_flow.ViewFlowTokens
+              init_args: {temperature: 0.02}
+            enc_mask: random
+            enc_mask_ratio: 0.5
+            dec_mask: geometry
+            dec_mask_ratio: 0.5
+            coarse_to_fine: true
+            local_gaussian_skip: true
             teacher_sem_dim: 64
             init_depth: 2.0
-            point_features: 32
     head:
       class_path: unisplat.tasks.downstream.LinearSegmentationHead
       init_args:

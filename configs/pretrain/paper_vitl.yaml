@@ -40,25 +40,53 @@ model:
     model:
       class_path: unisplat.models.UniSplat
       init_args:
-        encoder: vit_large
         image_size: [256, 256]
-        patch_size: 16
-        gaussian_grid: [16, 16]
-        decoder_width: 512
-        decoder_depth: 8
-        decoder_heads: 8
-        camera_iterations: 4
-        camera_trunk_depth: 4
-        sem_children: 10
-        app_children: 10
+        encoder:
+          class_path: unisplat.models.encoder.MultiViewEncoder
+          init_args:
+            embed_dim: 1024
+            depth: 24
+            num_heads: 16
+            patch_size: 16
+            gaussian_grid: [16, 16]
+            num_registers: 4
+            grad_checkpointing: true
+        decoder:
+          class_path: unisplat.models.decoder.MultiViewDecoder
+          init_args:
+            embed_dim: 512
+            depth: 8
+            num_heads: 8
+            grad_checkpointing: true
+        camera_coarse:            # camera_final (unset): the same head on the decoder's camera tokens
+          class_path: unisplat.models.heads.camera.CameraHead
+          init_args:
+            trunk_depth: 4
+            iterations: 4
+        gaussian_anchor:
+          class_path: unisplat.models.heads.gaussians.AnchorGaussianHead
+          init_args:
+            sem_dim: 64
+        gaussian_sem:             # K_s semantic Gaussians per anchor
+          class_path: unisplat.models.heads.gaussians.ChildGaussianHead
+          init_args:
+            children: 10
+        gaussian_app:             # K_a appearance Gaussians per semantic Gaussian
+          class_path: unisplat.models.heads.gaussians.ChildGaussianHead
+          init_args:
+            children: 10
+        point_head:
+          class_path: unisplat.models.heads.point.DPTPointHead
+          init_args:
+            features: 256
+        renderer: torch           # RENDERERS name, or class_path unisplat.render.SplatRenderer with settings
         enc_mask: random
         enc_mask_ratio: 0.5
         dec_mask: geometry
         dec_mask_ratio: 0.5
         coarse_to_fine: true
-        sem_dim: 64
         teacher_sem_dim: 512
-        grad_checkpointing: true
+        init_depth: 2.5
     objective:
       class_path: unisplat.losses.UniSplatObjective
       init_args:
@@ -70,7 +98,8 @@ model:
         lambda_point: 1.5
         lambda_recalib: 1.0
         lambda_recalib_geo: 0.5
-        lambda_recalib_geom: 0.001
+        lambda_recalib_sem: 1.0
+        lambda_recalib_depth: 0.0   # the config's λ_recalib_geom = 0.001 term, off (as in the first build)
     lr: 1.0e-4
     weight_decay: 0.05
     warmup_fraction: 0.1

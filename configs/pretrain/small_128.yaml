@@ -5,7 +5,7 @@
 # tools/bench/bench_train_step.py, which also gives step time and FLOPs; GPU figures when one is lent).
 # The 128² synthetic set is generated under data/synth128 on first use.
 #   unisplat fit --config configs/pretrain/small_128.yaml
-# The recalibration depth term is on (λ_recalib_geom = 0.1): without it the rendered depth drifted off the
+# The recalibration depth term is on (lambda_recalib_depth = 0.1): without it the rendered depth drifted off the
 # scene in tiny-config runs and the occlusion test of L_recalib then accepted almost no pixel.
 seed_everything: 0
 trainer:
@@ -41,33 +41,56 @@ model:
     model:
       class_path: unisplat.models.UniSplat
       init_args:
-        encoder: vit_small
         image_size: [128, 128]
-        patch_size: 16
-        num_registers: 4
-        gaussian_grid: [8, 8]
-        decoder_width: 384
-        decoder_depth: 6
-        decoder_heads: 6
-        camera_iterations: 4
-        camera_trunk_depth: 2
-        sem_children: 10
-        app_children: 10
+        encoder:
+          class_path: unisplat.models.encoder.MultiViewEncoder
+          init_args:
+            embed_dim: 384
+            depth: 12
+            num_heads: 6
+            patch_size: 16
+            gaussian_grid: [8, 8]
+            num_registers: 4
+        decoder:
+          class_path: unisplat.models.decoder.MultiViewDecoder
+          init_args:
+            embed_dim: 384
+            depth: 6
+            num_heads: 6
+        camera_coarse:            # camera_final (unset): the same head on the decoder's camera tokens
+          class_path: unisplat.models.heads.camera.CameraHead
+          init_args:
+            trunk_depth: 2
+            iterations: 4
+        gaussian_anchor:
+          class_path: unisplat.models.heads.gaussians.AnchorGaussianHead
+          init_args:
+            sem_dim: 64
+        gaussian_sem:             # K_s semantic Gaussians per anchor
+          class_path: unisplat.models.heads.gaussians.ChildGaussianHead
+          init_args:
+            children: 10
+        gaussian_app:             # K_a appearance Gaussians per semantic Gaussian
+          class_path: unisplat.models.heads.gaussians.ChildGaussianHead
+          init_args:
+            children: 10
+        point_head:
+          class_path: unisplat.models.heads.point.DPTPointHead
+          init_args:
+            features: 128
+        renderer: torch           # RENDERERS name, or class_path unisplat.render.SplatRenderer with settings
         enc_mask: random
         enc_mask_ratio: 0.5
         dec_mask: geometry
         dec_mask_ratio: 0.5
         coarse_to_fine: true
-        sem_dim: 64
         teacher_sem_dim: 64
         init_depth: 2.0
-        point_features: 128
     objective:
       class_path: unisplat.losses.UniSplatObjective
       init_args:
         lambda_lpips: 0.0
-        use_recalib_geom: true
-        lambda_recalib_geom: 0.1
+        lambda_recalib_depth: 0.1
     lr: 2.0e-4
     weight_decay: 0.05
     warmup_fraction: 0.05

@@ -5,11 +5,11 @@
 #   unisplat fit --config configs/pretrain/tiny.yaml
 # Settings that make this budget learn (the paper config keeps the DESIGN defaults). "val" below = 8 validation
 # scenes after 300 steps, each setting added in turn; 10-minute numbers: tools/bench/learning_report.py (29 scenes):
-# - use_recalib_geom / lambda_recalib_geom 0.1: without a term tying G_app's rendered depth to the point
+# - lambda_recalib_depth 0.1 (the first build's use_recalib_geom / lambda_recalib_geom): without a term tying G_app's rendered depth to the point
 #   head, the rendered depth drifts off the scene (median 0.9 → 3.4× the true depth in 300 steps), the
 #   occlusion test of L_recalib then accepts no pixel (valid fraction 0.05 → 0) and L_recalib does nothing.
 #   With it the rendered depth stays at 0.95–1.06× and the valid fraction at 0.3–0.6.
-# - camera_flow: the camera heads alone never learn the relative pose here (their C_final rotation error
+# - view_flow (the first build's camera_flow): the camera heads alone never learn the relative pose here (their C_final rotation error
 #   equals the identity pose's to 0.01° after 600 pose-only steps; an early-fusion CNN does no better in
 #   1,400), so cross-view flow tokens hand them the patch matching (val rotation 32.2° → 29.1°).
 # - recalib_pose_grad false: the recalibration's camera gradient is ~25× L_pose's at initialisation and
@@ -49,38 +49,59 @@ model:
     model:
       class_path: unisplat.models.UniSplat
       init_args:
-        encoder: vit_tiny_test
         image_size: [64, 64]
-        patch_size: 8
-        encoder_width: 96
-        encoder_depth: 4
-        encoder_heads: 4
-        num_registers: 2
-        gaussian_grid: [8, 8]
-        decoder_width: 96
-        decoder_depth: 2
-        decoder_heads: 4
-        camera_iterations: 2
-        camera_trunk_depth: 1
-        sem_children: 4
-        app_children: 4
+        encoder:
+          class_path: unisplat.models.encoder.MultiViewEncoder
+          init_args:
+            embed_dim: 96
+            depth: 4
+            num_heads: 4
+            patch_size: 8
+            gaussian_grid: [8, 8]
+            num_registers: 2
+        decoder:
+          class_path: unisplat.models.decoder.MultiViewDecoder
+          init_args:
+            embed_dim: 96
+            depth: 2
+            num_heads: 4
+        camera_coarse:            # camera_final (unset): the same head on the decoder's camera tokens
+          class_path: unisplat.models.heads.camera.CameraHead
+          init_args:
+            trunk_depth: 1
+            iterations: 2
+        gaussian_anchor:
+          class_path: unisplat.models.heads.gaussians.AnchorGaussianHead
+          init_args:
+            sem_dim: 64
+        gaussian_sem:             # K_s semantic Gaussians per anchor
+          class_path: unisplat.models.heads.gaussians.ChildGaussianHead
+          init_args:
+            children: 4
+        gaussian_app:             # K_a appearance Gaussians per semantic Gaussian
+          class_path: unisplat.models.heads.gaussians.ChildGaussianHead
+          init_args:
+            children: 4
+        point_head:
+          class_path: unisplat.models.heads.point.DPTPointHead
+          init_args:
+            features: 32
+        renderer: torch           # RENDERERS name, or class_path unisplat.render.SplatRenderer with settings
+        view_flow:                # cross-view flow tokens for both camera heads (off in the paper)
+          class_path: unisplat.models.heads.view_flow.ViewFlowTokens
         enc_mask: random
         enc_mask_ratio: 0.25
         dec_mask: geometry
         dec_mask_ratio: 0.25
         coarse_to_fine: true
-        camera_flow: true
-        sem_dim: 64
         teacher_sem_dim: 64
         init_depth: 2.0
-        point_features: 32
     objective:
       class_path: unisplat.losses.UniSplatObjective
       init_args:
         lambda_lpips: 0.0
         lambda_pose: 50.0
-        use_recalib_geom: true
-        lambda_recalib_geom: 0.1
+        lambda_recalib_depth: 0.1
         recalib_pose_grad: false
     lr: 1.0e-3
     weight_decay: 0.05

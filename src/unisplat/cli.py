@@ -24,7 +24,7 @@ Data and tools:
   data convert  transforms.json / COLMAP captures -> shards   (unisplat data convert --help)
   data inspect  validate shards, print their schema, write a Rerun recording
   data teach    write a teacher's pseudo labels into a shard set (--report: agreement with the ground truth)
-  list          the registered components (encoders, heads, renderers, losses, text encoders, teachers)
+  list          the registered components (encoders, decoders, heads, renderers, text encoders, teachers)
   grid          run an ablation grid of configs               (unisplat grid --help)
   export        CKPT --out DIR: the encoder alone (safetensors) for unisplat.load_encoder
 

@@ -1,23 +1,34 @@
 """``unisplat grid``: run an ablation grid — one ``unisplat fit`` per override config stacked on a base
 config — then (optionally) evaluate every checkpoint, and write one comparison table.
 
-Each run gets its own directory ``OUT/<name>``; a run whose ``done.json`` exists is not repeated, so an
-interrupted grid resumes where it stopped. Runs go one after another in subprocesses (a crash in one
-run is recorded and the grid goes on).
+Each cell owns its run directory ``OUT/<name>``, whatever logger the base config sets: the grid points the
+trainer's ``default_root_dir`` and the logger's ``save_dir`` (or ``root_dir``) there, so the checkpoints, the
+logged metrics and the saved ``config.yaml`` of a cell are its own. A cell is done (``done.json``) only when its
+fit succeeded, left a checkpoint inside its directory and (with ``--eval-config``) its evaluation wrote
+``results.json``; anything less is an error that a rerun repairs. Runs go one after another in subprocesses
+(a crash in one run is recorded and the grid goes on).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import importlib
+import inspect
 import json
 import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
+
+import yaml
 
 from unisplat.files import write_text_atomic
+
+# evaluation numbers shown by default (dotted keys into results.json; a list index picks AUC@5°)
+EVAL_COLUMNS = ("target.nvs.psnr", "target.nvs.ssim", "source.ovss.miou", "target.ovss.miou",
+                "source.depth.rendered.rel", "pose.C_final.overall.auc.0")  # fmt: skip
 
 
 def last_logged_metrics(run_dir: Path) -> dict[str, float]:
@@ -39,46 +50,130 @@ def find_checkpoint(run_dir: Path) -> Path | None:
     return (last or ckpts or [None])[-1]
 
 
-def run_one(name: str, base: list[str], override: Path, out: Path, extra: list[str], eval_config: str | None) -> dict:
-    """Fit (and evaluate) one grid cell; returns its record (also written to ``done.json``)."""
-    run_dir = out / name
+def merged_config(paths: Sequence[str]) -> dict[str, Any]:
+    """The YAML files merged left to right (nested dicts merge; other values replace), as LightningCLI does."""
+
+    def merge(a: Any, b: Any) -> Any:
+        if isinstance(a, dict) and isinstance(b, dict):
+            return {**a, **{k: merge(a.get(k), v) for k, v in b.items()}}
+        return b
+
+    out: dict[str, Any] = {}
+    for path in paths:
+        out = merge(out, yaml.safe_load(Path(path).read_text()) or {})
+    return out
+
+
+def logger_dir_args(configs: Sequence[str], run_dir: Path) -> list[str]:
+    """Command-line overrides that put the (base) logger's files into ``run_dir``.
+
+    ``logger: false`` / ``true`` / unset need none (``default_root_dir`` places them); a ``class_path`` logger
+    gets its ``save_dir`` or ``root_dir`` set. A logger list, or a logger with neither argument, is an error:
+    the grid could not keep its cells apart.
+    """
+    logger = merged_config(configs).get("trainer", {}).get("logger")
+    if logger is None or isinstance(logger, bool):
+        return []
+    if not isinstance(logger, dict) or "class_path" not in logger:
+        raise SystemExit(
+            f"unisplat grid: trainer.logger of {list(configs)} is {logger!r}; the grid needs one logger given by "
+            "class_path (or true/false) to give each cell its own run directory"
+        )
+    module, _, name = str(logger["class_path"]).rpartition(".")
+    try:
+        cls = getattr(importlib.import_module(module or "lightning.pytorch.loggers"), name)
+    except (ImportError, AttributeError) as err:
+        raise SystemExit(f"unisplat grid: cannot import the base logger {logger['class_path']!r}: {err}") from err
+    params = inspect.signature(cls.__init__).parameters
+    for arg in ("save_dir", "root_dir"):
+        if arg in params:
+            return [f"--trainer.logger.init_args.{arg}={run_dir}"]
+    raise SystemExit(
+        f"unisplat grid: the base logger {logger['class_path']} has no save_dir / root_dir argument, so its files "
+        "cannot be kept inside each cell's run directory"
+    )
+
+
+def run_one(
+    name: str,
+    base: list[str],
+    override: Path,
+    out: Path,
+    extra: list[str],
+    eval_config: str | None,
+    eval_extra: Sequence[str] = (),
+) -> dict:
+    """Fit (and evaluate) one grid cell; returns its record (``done.json`` only when everything succeeded)."""
+    run_dir = (out / name).resolve()
     done = run_dir / "done.json"
     if done.is_file():
         return json.loads(done.read_text())
     run_dir.mkdir(parents=True, exist_ok=True)
+    configs = [*base, str(override)]
     cmd = [sys.executable, "-m", "unisplat.cli", "fit"]
-    for cfg in base:
+    for cfg in configs:
         cmd += ["--config", cfg]
-    cmd += ["--config", str(override), f"--trainer.default_root_dir={run_dir}", *extra]
+    cmd += [f"--trainer.default_root_dir={run_dir}", *logger_dir_args(configs, run_dir), *extra]
     start = time.perf_counter()
     with (run_dir / "fit.log").open("w") as log:
         rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT).returncode
     record: dict = {"name": name, "override": str(override), "returncode": rc,
-                    "fit_seconds": round(time.perf_counter() - start, 1), "command": cmd}
+                    "fit_seconds": round(time.perf_counter() - start, 1), "command": cmd}  # fmt: skip
     record["metrics"] = last_logged_metrics(run_dir)
     ckpt = find_checkpoint(run_dir)
     record["checkpoint"] = str(ckpt) if ckpt else None
-    if rc == 0 and ckpt is not None and eval_config:
-        eval_dir = run_dir / "eval"
-        ecmd = [sys.executable, "-m", "unisplat.cli", "test", "--config", eval_config,
-                f"--model.checkpoint={ckpt}", f"--model.results_dir={eval_dir}",
-                f"--trainer.default_root_dir={eval_dir}"]
-        with (run_dir / "eval.log").open("w") as log:
-            record["eval_returncode"] = subprocess.run(ecmd, stdout=log, stderr=subprocess.STDOUT).returncode
-        results = eval_dir / "results.json"
-        record["results"] = json.loads(results.read_text()) if results.is_file() else None
-    if rc == 0:
+    record["error"] = None
+    if rc != 0:
+        record["error"] = f"fit failed with return code {rc} (see {run_dir / 'fit.log'})"
+    elif ckpt is None:
+        record["error"] = f"fit left no checkpoint under {run_dir} (is ModelCheckpoint in the base callbacks?)"
+    elif eval_config:
+        record.update(evaluate(run_dir, ckpt, eval_config, eval_extra))
+    if record["error"] is None:
         write_text_atomic(done, json.dumps(record, indent=2))
     return record
 
 
-def summary_table(records: list[dict], keys: Sequence[str]) -> str:
-    """Markdown table: one row per run, the chosen logged metrics as columns."""
-    head = "| run | status | " + " | ".join(keys) + " |"
-    lines = [head, "|" + "---|" * (len(keys) + 2)]
+def evaluate(run_dir: Path, ckpt: Path, eval_config: str, extra: Sequence[str]) -> dict:
+    """``unisplat test`` of one checkpoint into ``run_dir/eval``; its results.json (or the error)."""
+    eval_dir = run_dir / "eval"
+    cmd = [sys.executable, "-m", "unisplat.cli", "test", "--config", eval_config, f"--model.checkpoint={ckpt}",
+           f"--model.results_dir={eval_dir}", f"--trainer.default_root_dir={eval_dir}",
+           *logger_dir_args([eval_config], eval_dir), *extra]  # fmt: skip
+    with (run_dir / "eval.log").open("w") as log:
+        rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT).returncode
+    results = eval_dir / "results.json"
+    out: dict = {"eval_command": cmd, "eval_returncode": rc, "results": None}
+    if rc == 0 and results.is_file():
+        out["results"] = json.loads(results.read_text())
+    else:
+        out["error"] = f"evaluation failed with return code {rc} (see {run_dir / 'eval.log'})"
+    return out
+
+
+def result_value(results: Any, key: str) -> Any:
+    """The value at a dotted ``key`` of results.json (integers index lists); None when absent."""
+    node = results
+    for part in key.split("."):
+        if isinstance(node, list) and part.isdigit() and int(part) < len(node):
+            node = node[int(part)]
+        elif isinstance(node, dict) and part in node:
+            node = node[part]
+        else:
+            return None
+    return node
+
+
+def summary_table(records: list[dict], keys: Sequence[str], eval_keys: Sequence[str] = ()) -> str:
+    """Markdown table: one row per run, the chosen logged metrics and evaluation results as columns."""
+    head = "| run | status | " + " | ".join([*keys, *eval_keys]) + " |"
+    lines = [head, "|" + "---|" * (len(keys) + len(eval_keys) + 2)]
     for r in records:
-        status = "ok" if r["returncode"] == 0 else f"failed ({r['returncode']}, see {r['name']}/fit.log)"
+        status = "ok" if r.get("error") is None and r["returncode"] == 0 else f"failed: {r.get('error') or r['returncode']}"
         cells = [f"{r['metrics'][k]:.4g}" if k in r["metrics"] else "–" for k in keys]
+        for k in eval_keys:
+            value = result_value(r.get("results"), k)
+            cells.append(f"{value:.4g}" if isinstance(value, (int, float)) and value == value else "–")
         lines.append(f"| {r['name']} | {status} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -91,6 +186,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--eval-config", help="evaluate each checkpoint with this config (unisplat test)")
     parser.add_argument("--metrics", nargs="*", default=["train/loss/total", "val/psnr", "val/loss/total"],
                         help="logged metrics shown in the summary table")
+    parser.add_argument("--eval-columns", nargs="*", default=list(EVAL_COLUMNS),
+                        help="results.json entries (dotted keys) shown in the summary table after an evaluation")
+    parser.add_argument("--eval-arg", action="append", default=[],
+                        help="an extra argument of every evaluation (repeatable), e.g. a smaller test split")
     parser.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     args, extra = parser.parse_known_args(argv)
     out = Path(args.out)
@@ -102,21 +201,24 @@ def main(argv: Sequence[str] | None = None) -> None:
         raise SystemExit(f"unisplat grid: config file(s) not found: {missing}")
     if args.dry_run:
         for name, ov in zip(names, args.overrides):
-            base = " ".join(f"--config {b}" for b in args.base)
-            print(f"unisplat fit {base} --config {ov} --trainer.default_root_dir={out / name} {' '.join(extra)}")
+            configs = [*args.base, ov]
+            where = [f"--trainer.default_root_dir={out / name}", *logger_dir_args(configs, out / name)]
+            print("unisplat fit " + " ".join(f"--config {c}" for c in configs) + " " + " ".join([*where, *extra]))
         return
     out.mkdir(parents=True, exist_ok=True)
     records = []
     for name, ov in zip(names, args.overrides):
         print(f"[grid] {name} ...", flush=True)
-        records.append(run_one(name, args.base, Path(ov), out, extra, args.eval_config))
-        print(f"[grid] {name}: returncode {records[-1]['returncode']} in {records[-1]['fit_seconds']} s", flush=True)
-    table = summary_table(records, args.metrics)
+        records.append(run_one(name, args.base, Path(ov), out, extra, args.eval_config, args.eval_arg))
+        r = records[-1]
+        print(f"[grid] {name}: {r.get('error') or 'ok'} (fit {r['fit_seconds']} s)", flush=True)
+    table = summary_table(records, args.metrics, args.eval_columns if args.eval_config else ())
     write_text_atomic(out / "grid.json", json.dumps(records, indent=2))
     write_text_atomic(out / "grid.md", table + "\n")
     print(table)
-    if any(r["returncode"] != 0 for r in records):
-        raise SystemExit(1)
+    failed = [r["name"] for r in records if r.get("error") is not None or r["returncode"] != 0]
+    if failed:
+        raise SystemExit(f"unisplat grid: cells {failed} failed (see their logs under {out})")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,7 @@
-"""A tiny string registry: short names for encoders, heads, renderers, losses, text encoders and teachers."""
+"""A tiny string registry: short names for the parts a model is composed of (encoders, decoders, heads,
+renderers), for text encoders and for teachers. Every entry is built by something in ``src/`` (a registry name
+is a valid value of the matching ``UniSplat`` argument; text encoders by ``build_text_encoder``, teachers by
+``unisplat data teach``)."""
 
 from __future__ import annotations
 
@@ -54,20 +57,19 @@ class Registry:
 
 
 ENCODERS = Registry("encoders")
+DECODERS = Registry("decoders")
 HEADS = Registry("heads")
 RENDERERS = Registry("renderers")
-LOSSES = Registry("losses")
 TEXT_ENCODERS = Registry("text_encoders")
 TEACHERS = Registry("teachers")
 
-ALL_REGISTRIES = (ENCODERS, HEADS, RENDERERS, LOSSES, TEXT_ENCODERS, TEACHERS)
+ALL_REGISTRIES = (ENCODERS, DECODERS, HEADS, RENDERERS, TEXT_ENCODERS, TEACHERS)
 
 # Modules whose import fills the registries (``unisplat list`` imports them).
 COMPONENT_MODULES = (
     "unisplat.render",
     "unisplat.models.unisplat",
-    "unisplat.losses",
-    "unisplat.models.text",
+    "unisplat.text",
     "unisplat.data.teachers.oracle",
     "unisplat.data.teachers.vggt",
 )

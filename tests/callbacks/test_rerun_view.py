@@ -69,26 +69,21 @@ def fabricated_step(seed: int = 0) -> tuple[ModelOutput, Batch]:
 
 
 class ViewedTask(LightningModule):
-    """The smallest task honouring the last-output contract of RerunTrainingView."""
+    """The smallest task honouring RerunTrainingView's contract: training_step returns its output and batch."""
 
     def __init__(self, store: bool = True) -> None:
         super().__init__()
         self.layer = torch.nn.Linear(1, 1)
         self.store = store
-        self.keep_last_output = False
-        self.last_output = None
-        self.last_batch = None
-        self.stored_steps: list[int] = []
 
     def training_step(self, batch, batch_idx):
         loss = self.layer(batch[0]).pow(2).mean()
         self.log("loss/total", loss)
         self.log("loss/constant", 1.0)
-        if self.keep_last_output and self.store:
-            output, view_batch = fabricated_step(self.global_step)
-            self.last_output, self.last_batch = output.detach(), view_batch.detach()
-            self.stored_steps.append(self.global_step)
-        return loss
+        if not self.store:
+            return loss
+        output, view_batch = fabricated_step(self.global_step)
+        return {"loss": loss, "output": output.detach(), "batch": view_batch}
 
     def validation_step(self, batch, batch_idx):
         self.log("val/psnr", 20.0 + self.current_epoch)
@@ -121,8 +116,7 @@ def test_recording_holds_every_entity(tmp_path, capsys):
     task = ViewedTask()
     view = RerunTrainingView(every_n_steps=2, max_gaussians=50)
     fit(task, view, tmp_path, steps=3, epochs=2)
-    assert task.stored_steps == [0, 2, 4]  # only the viewed steps keep an output
-    assert task.last_output is None and task.keep_last_output is False
+    assert view._viewed_step == 4  # steps 0, 2, 4 of 6 are viewed
     path = tmp_path / "training_view.rrd"
     assert view.recording_path == str(path)
     assert str(path) in capsys.readouterr().out
@@ -173,14 +167,7 @@ def test_final_frusta_follow_decoded_pose(tmp_path):
 
 
 def test_missing_contract_raises_clearly(tmp_path):
-    class Plain(ViewedTask):
-        def __init__(self):
-            super().__init__()
-            del self.keep_last_output
-
-    with pytest.raises(RuntimeError, match="Plain does not support the view.*keep_last_output = False"):
-        fit(Plain(), RerunTrainingView(every_n_steps=1), tmp_path / "a", steps=1)
-    with pytest.raises(RuntimeError, match="left last_output=NoneType"):
+    with pytest.raises(RuntimeError, match="ViewedTask.training_step returned output=NoneType.*return"):
         fit(ViewedTask(store=False), RerunTrainingView(every_n_steps=1), tmp_path / "b", steps=1)
 
 
@@ -193,7 +180,6 @@ def test_other_ranks_write_nothing(tmp_path):
     view.setup(trainer, task, "fit")
     view.on_fit_start(trainer, task)
     view.on_train_batch_start(trainer, task, None, 0)
-    assert task.keep_last_output is False
     view.on_train_batch_end(trainer, task, None, None, 0)
     view.on_fit_end(trainer, task)
     assert list(tmp_path.iterdir()) == [] and view.recording_path is None

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
+import yaml
 
 from unisplat.cli import make_cli
 
@@ -46,16 +47,35 @@ def base(tmp_path_factory):
     return _instantiate([TINY], [f"--trainer.default_root_dir={tmp_path_factory.mktemp('base')}"])
 
 
+def _flat(tree, prefix=""):
+    """A nested config tree as {dotted.key: leaf}."""
+    if isinstance(tree, dict):
+        return {k: v for key, sub in tree.items() for k, v in _flat(sub, f"{prefix}{key}.").items()}
+    return {prefix[:-1]: tree}
+
+
+def _leaves(node, prefix=""):
+    if isinstance(node, dict):
+        for key, sub in node.items():
+            yield from _leaves(sub, f"{prefix}{key}.")
+    else:
+        yield prefix[:-1]
+
+
 @pytest.mark.parametrize("path", _ablations(), ids=lambda p: str(p.relative_to(CONFIGS)))
 def test_every_ablation_overrides_the_tiny_config(path, base, tmp_path):
+    assert "class_path" not in path.read_text(), f"{path} changes a class_path (that drops earlier init_args)"
     cli = _instantiate([TINY, path], [f"--trainer.default_root_dir={tmp_path}"])
-    changed = {k for k in cli.model.model.config if cli.model.model.config[k] != base.model.model.config[k]}
+    changed = {k for k, v in _flat(cli.model.model.config).items() if _flat(base.model.model.config).get(k) != v}
     objective = {k: v for k, v in vars(cli.model.objective).items() if not k.startswith("_")}
     objective_base = {k: v for k, v in vars(base.model.objective).items() if not k.startswith("_")}
     data_changed = cli.datamodule.n_context != base.datamodule.n_context
     assert changed or objective != objective_base or data_changed or path.stem in ("full", "random50_geo50"), (
         f"{path} changes nothing in the tiny config"
     )
+    # what changed in the model's tree is what the override names (and nothing else)
+    named = {k.removeprefix("model.init_args.model.") for k in _leaves(yaml.safe_load(path.read_text()))}
+    assert changed <= named, f"{path}: the model changed at {sorted(changed - named)}, not named by the override"
 
 
 def test_paper_config_is_the_paper_model():
@@ -64,9 +84,8 @@ def test_paper_config_is_the_paper_model():
     assert next(model.parameters()).device.type == "meta"
     n = sum(p.numel() for p in model.encoder.parameters())
     assert 290e6 < n < 320e6, n  # ViT-L/16 encoder
-    cfg = model.config
-    assert cfg["gaussian_grid"] == [16, 16] or tuple(cfg["gaussian_grid"]) == (16, 16)
-    assert (cfg["sem_children"], cfg["app_children"]) == (10, 10)
-    assert (cfg["enc_mask_ratio"], cfg["dec_mask_ratio"]) == (0.5, 0.5)
+    assert model.gaussian_grid == (16, 16)
+    assert (model.gaussian_sem.children_per_parent, model.gaussian_app.children_per_parent) == (10, 10)
+    assert (model.enc_mask_ratio, model.dec_mask_ratio) == (0.5, 0.5)
     assert cli.model.hparams.lr == 1e-4 and cli.model.objective.weights["lpips"] == 0.05
     assert cli.datamodule.n_context == 2 and cli.datamodule.n_context_max == 8

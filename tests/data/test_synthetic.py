@@ -30,7 +30,7 @@ from unisplat.data.synthetic.raycast import Boxes, intersect_boxes
 from unisplat.data.synthetic.scene import sample_layout
 from unisplat.data.synthetic.textures import KINDS, albedo, material_table, sample_material
 from unisplat.geometry.camera import decode_pose, project, relative_viewmats, transform_points, unproject
-from unisplat.models.text import build_text_encoder
+from unisplat.text import build_text_encoder
 
 RES = 48
 OBJECT_CLASSES = range(4, 9)

@@ -8,16 +8,11 @@ import pytest
 import torch
 
 from unisplat.losses.geometric import iterative_pose_loss, normalised_confidence, point_loss
-from unisplat.registry import LOSSES
 
 
 def huber(d: float) -> float:
     """Huber with δ = 1, by hand."""
     return 0.5 * d * d if abs(d) <= 1 else abs(d) - 0.5
-
-
-def test_registered():
-    assert LOSSES.get("pose") is iterative_pose_loss and LOSSES.get("point") is point_loss
 
 
 def test_pose_loss_equals_hand_computation():

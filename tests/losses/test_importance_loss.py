@@ -9,7 +9,6 @@ import torch
 from unisplat.data.synthetic.generate import generate_scene
 from unisplat.geometry.camera import encode_pose, relative_viewmats, transform_points
 from unisplat.losses.importance import geometry_richness, importance_loss, teacher_depth
-from unisplat.registry import LOSSES
 
 from .conftest import FixedTextEncoder
 
@@ -19,10 +18,6 @@ def step_depth(h: int = 32, w: int = 32) -> torch.Tensor:
     depth = torch.linspace(2.0, 3.0, w).expand(h, w).clone()
     depth[8:24, 12:20] = 1.0
     return depth[None, None]
-
-
-def test_registered():
-    assert LOSSES.get("importance") is importance_loss
 
 
 def test_target_in_unit_range_and_highest_at_depth_edges():

@@ -11,7 +11,6 @@ import torch
 from unisplat.data.synthetic.generate import generate_scene
 from unisplat.geometry.camera import relative_viewmats
 from unisplat.losses.objective import UniSplatObjective
-from unisplat.registry import LOSSES
 from unisplat.models.unisplat import decode_cameras
 from unisplat.types import Batch, Cameras, Gaussians, ModelOutput, Teacher
 
@@ -89,10 +88,6 @@ def objective(monkeypatch) -> UniSplatObjective:
     return obj
 
 
-def test_registered():
-    assert LOSSES.get("unisplat") is UniSplatObjective
-
-
 def test_logs_every_term_and_total_is_the_weighted_sum(objective):
     batch = clip_batch()
     total, logs = objective(model_output(batch), batch)
@@ -134,43 +129,45 @@ def test_gradients_reach_every_prediction(objective):
     assert output.render_depth.grad is None  # only the occlusion test reads it (detached)
 
 
-def test_switches_drop_their_terms():
+def test_zero_weights_drop_their_terms():
     batch = clip_batch()
     output = model_output(batch)
-    obj = UniSplatObjective(use_rgb=False, use_sem=False, use_recalib_sem=False, use_imp=False, recalib_mode="same")
+    obj = UniSplatObjective(lambda_rgb=0, lambda_sem=0, lambda_recalib_sem=0, lambda_imp=0, recalib_mode="same")
     total, logs = obj(output, batch)
     assert set(logs) == {"loss/pose", "loss/point", "loss/geo", "loss/recalib_geo", "loss/recalib", "loss/total",
                          "recalib/valid_fraction"}  # fmt: skip
     expected = 1.2 * logs["loss/geo"].item() + 0.5 * logs["loss/recalib_geo"].item()
     assert total.item() == pytest.approx(expected, rel=1e-5)
-    geom = UniSplatObjective(use_lpips=False, use_recalib_geom=True)(output, batch)[1]
-    assert "loss/recalib_geom" in geom and "loss/lpips" not in geom
+    depth = UniSplatObjective(lambda_lpips=0, lambda_recalib_depth=0.1)(output, batch)[1]
+    assert "loss/recalib_depth" in depth and "loss/lpips" not in depth
+    # a group weight of 0 turns every member off, whatever the members' weights
+    no_geo = UniSplatObjective(lambda_lpips=0, lambda_geo=0)(output, batch)[1]
+    assert "loss/pose" not in no_geo and "loss/point" not in no_geo and "loss/geo" not in no_geo
 
 
-def test_missing_inputs_raise_naming_the_switch():
+def test_missing_inputs_raise_naming_the_weight():
     batch = clip_batch()
     output = model_output(batch)
     no_sem = dataclasses.replace(batch, teacher=dataclasses.replace(batch.teacher, sem=None))
-    with pytest.raises(ValueError, match="use_sem"):
-        UniSplatObjective(use_lpips=False)(output, no_sem)
-    with pytest.raises(ValueError, match="use_imp"):
-        UniSplatObjective(use_lpips=False)(dataclasses.replace(output, importance=None), batch)
-    with pytest.raises(ValueError, match="use_pose=True needs batch.teacher.pose_enc"):
-        UniSplatObjective(use_lpips=False, use_sem=False)(output, dataclasses.replace(batch, teacher=None))
+    with pytest.raises(ValueError, match="lambda_sem > 0"):
+        UniSplatObjective(lambda_lpips=0)(output, no_sem)
+    with pytest.raises(ValueError, match="lambda_imp > 0"):
+        UniSplatObjective(lambda_lpips=0)(dataclasses.replace(output, importance=None), batch)
+    with pytest.raises(ValueError, match="lambda_pose > 0 needs batch.teacher.pose_enc"):
+        UniSplatObjective(lambda_lpips=0, lambda_sem=0)(output, dataclasses.replace(batch, teacher=None))
     with pytest.raises(ValueError, match="recalib_mode"):
         UniSplatObjective(recalib_mode="both")
     with pytest.raises(ValueError, match="lambda_sem"):
         UniSplatObjective(lambda_sem=-1.0)
-    off = dict(use_rgb=False, use_sem=False, use_pose=False, use_point=False, use_recalib_geo=False,
-               use_recalib_sem=False, use_imp=False)  # fmt: skip
-    with pytest.raises(ValueError, match="switched off"):
+    off = dict(lambda_rgb=0, lambda_sem=0, lambda_geo=0, lambda_recalib=0, lambda_imp=0)
+    with pytest.raises(ValueError, match="every loss weight is 0"):
         UniSplatObjective(**off)(output, batch)
 
 
 def test_recalibration_can_leave_the_cameras_to_the_pose_loss():
     batch = clip_batch()
-    only_recalib = dict(use_lpips=False, use_rgb=False, use_sem=False, use_pose=False, use_point=False,
-                        use_imp=False, use_recalib_geom=True)  # fmt: skip
+    only_recalib = dict(lambda_lpips=0, lambda_rgb=0, lambda_sem=0, lambda_geo=0, lambda_imp=0,
+                        lambda_recalib_depth=0.1)  # fmt: skip
     values = []
     for pose_grad in (True, False):
         output = model_output(batch)

@@ -8,7 +8,6 @@ import torch
 from unisplat.losses.objective import UniSplatObjective
 from unisplat.losses.photometric import PerceptualLoss, photometric_l1
 from unisplat.metrics.perceptual import VGG16_WEIGHTS_FILE
-from unisplat.registry import LOSSES
 
 
 @pytest.fixture
@@ -16,10 +15,6 @@ def empty_torch_home(tmp_path, monkeypatch):
     """``$TORCH_HOME`` pointing at an empty folder: no VGG weights."""
     monkeypatch.setenv("TORCH_HOME", str(tmp_path))
     return tmp_path
-
-
-def test_registered():
-    assert "photometric_l1" in LOSSES and "lpips" in LOSSES
 
 
 def test_l1_value_and_shape_check():
@@ -43,7 +38,7 @@ def test_check_ready_raises_without_vgg_weights(empty_torch_home):
 def test_check_ready_passes_without_lpips_or_with_weights(empty_torch_home):
     UniSplatObjective(lambda_lpips=0.0).check_ready()
     UniSplatObjective(lambda_rgb=0.0, lambda_lpips=0.0).check_ready()  # "w/o self-sup."
-    UniSplatObjective(use_lpips=False).check_ready()
+    UniSplatObjective(lambda_lpips=0.0).check_ready()
     UniSplatObjective(lpips_random_backbone=True).check_ready()
     checkpoints = empty_torch_home / "hub" / "checkpoints"
     checkpoints.mkdir(parents=True)

@@ -16,7 +16,6 @@ from unisplat.losses.recalibration import (
     reproject,
     view_pairs,
 )
-from unisplat.registry import LOSSES
 
 DEGREES = (0.0, 0.5, 1.0, 2.0, 4.0)
 
@@ -39,11 +38,6 @@ def one_hot_semantics(labels: torch.Tensor) -> torch.Tensor:
 def geo(clip, viewmats=None, mode="cross", depth_tol=0.05):
     vm = clip.viewmats if viewmats is None else viewmats
     return recalibration_geo(clip.points, vm, clip.Ks, clip.images, clip.images, clip.depth, mode, depth_tol)
-
-
-def test_registered():
-    for name in ("recalibration_geo", "recalibration_sem", "recalibration_depth"):
-        assert name in LOSSES
 
 
 def test_view_pairs_cross_includes_same_view():

@@ -6,16 +6,11 @@ import pytest
 import torch
 
 from unisplat.losses.semantic import semantic_distillation
-from unisplat.registry import LOSSES
 
 
 def features(*pixels: tuple[float, float]) -> torch.Tensor:
     """[1, 1, 2, 1, n] from n 2-d pixel features."""
     return torch.tensor(pixels).T.reshape(1, 1, 2, 1, len(pixels))
-
-
-def test_registered():
-    assert LOSSES.get("semantic_distillation") is semantic_distillation
 
 
 def test_hand_value_and_zero_norm_teacher_pixels_are_masked():

@@ -36,7 +36,7 @@ def chain(ks: int = 3, ka: int = 2) -> tuple[list[torch.nn.Module], list[tuple[G
     """G_geo → anchors → K_s semantic children → K_a appearance children."""
     torch.manual_seed(0)
     heads = [CoarseGaussianHead(C, (GH, GW)), AnchorGaussianHead(C, sem_dim=16)]
-    heads += [ChildGaussianHead(C, ks, sem_dim=16), ChildGaussianHead(C, ka, sem_dim=16)]
+    heads += [ChildGaussianHead(C, 16, ks), ChildGaussianHead(C, 16, ka)]
     cams = cameras(requires_grad=True)
     geo = heads[0](tokens(1), *cams, HW)
     anchor = heads[1](tokens(2), geo[0])
@@ -143,8 +143,8 @@ def test_default_initial_renders_have_high_alpha_at_the_default_depth(children):
     Ks = intrinsics_from_fov(torch.tensor([[1.2]]), torch.tensor([[1.2]]), hw)
     geo = CoarseGaussianHead(dim, grid, init_depth=2.5)(torch.randn(1, 1, 36, dim), viewmats, Ks, hw)
     anchor = AnchorGaussianHead(dim)(torch.randn(1, 1, 36, dim), geo[0])
-    sem = ChildGaussianHead(dim, children)(*anchor)
-    app = ChildGaussianHead(dim, children)(*sem)
+    sem = ChildGaussianHead(dim, children=children)(*anchor)
+    app = ChildGaussianHead(dim, children=children)(*sem)
     for (g, _), channel in zip((geo, anchor, sem, app), ("importance", "rgb", "rgb", "rgb")):
         out = render(g, Cameras(viewmats, Ks, hw), channels=(channel,), mode="RGB+ED")
         assert out.alpha.mean() > 0.8 and out.alpha.flatten().quantile(0.05) > 0.5
@@ -193,7 +193,7 @@ def test_outputs_stay_bounded_for_large_weights():
 def test_children_start_apart_inside_their_parent():
     torch.manual_seed(0)
     anchor, al = AnchorGaussianHead(C, sem_dim=8)(tokens(2), chain()[1][0][0])
-    child_head = ChildGaussianHead(C, 8, sem_dim=8, init_spread=0.6)
+    child_head = ChildGaussianHead(C, sem_dim=8, children=8, init_spread=0.6)
     children, _ = child_head(anchor, al)
     local = local_offsets(children, anchor, 8) / anchor.scales[:, :, None]  # in parent scales
     assert local.abs().max() < 0.75
@@ -207,8 +207,8 @@ def test_children_start_apart_inside_their_parent():
         (lambda: CoarseGaussianHead(C, (GH, GW)), lambda h: h(torch.zeros(1, 1, 5, C), *cameras(), HW), "n_g"),
         (lambda: CoarseGaussianHead(C, (GH, GW)), lambda h: h(torch.zeros(B, V, GH * GW, 7), *cameras(), HW), "c ="),
         (lambda: AnchorGaussianHead(C), lambda h: h(tokens(), chain()[1][2][0]), "parent has"),
-        (lambda: ChildGaussianHead(C, 2), lambda h: h(chain()[1][1][0], torch.zeros(B, 3, C)), "parent has"),
-        (lambda: ChildGaussianHead(C, 0), None, "children"),
+        (lambda: ChildGaussianHead(C, children=2), lambda h: h(chain()[1][1][0], torch.zeros(B, 3, C)), "parent has"),
+        (lambda: ChildGaussianHead(C, children=0), None, "children"),
         (lambda: CoarseGaussianHead(C, (GH, GW), init_scale_ratio=5.0), None, "max_ratio"),
     ],
 )

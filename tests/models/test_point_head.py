@@ -10,7 +10,7 @@ from unisplat.registry import HEADS
 @pytest.mark.parametrize("n_layers, grid, image", [(4, (4, 4), (32, 32)), (2, (2, 4), (16, 32))])
 def test_shapes_confidence_and_every_parameter_gets_a_gradient(n_layers, grid, image):
     torch.manual_seed(0)
-    head = HEADS.build("dpt_point", dim=48, features=16, layer_channels=[16, 32, 64, 64][:n_layers])
+    head = HEADS.build("dpt_point", dim=48, num_layers=n_layers, features=16, layer_channels=[16, 32, 64, 64][:n_layers])
     layers = [torch.randn(2, 3, grid[0] * grid[1], 48, requires_grad=True) for _ in range(n_layers)]
     points, conf = head(layers, grid, image)
     assert points.shape == (2, 3, *image, 3) and conf.shape == (2, 3, *image)
@@ -28,7 +28,7 @@ def test_inverse_log_is_odd_and_exact():
 
 
 def test_bad_inputs_raise():
-    head = DPTPointHead(48, features=16, layer_channels=[16, 32])
+    head = DPTPointHead(48, 2, features=16, layer_channels=[16, 32])
     with pytest.raises(ValueError, match="expected 2 layers"):
         head([torch.randn(1, 1, 16, 48)], (4, 4), (32, 32))
     with pytest.raises(ValueError, match="do not fill"):
@@ -36,7 +36,7 @@ def test_bad_inputs_raise():
 
 
 def test_prior_puts_zero_residual_points_on_the_starting_cameras_rays_at_the_prior_depth():
-    head = DPTPointHead(48, features=16, layer_channels=[16, 32], prior_depth=2.5, prior_fov_deg=60.0)
+    head = DPTPointHead(48, 2, 2.5, features=16, layer_channels=[16, 32], prior_fov_deg=60.0)
     torch.nn.init.zeros_(head.out_conv2[-1].weight)
     torch.nn.init.zeros_(head.out_conv2[-1].bias)
     points, conf = head([torch.randn(1, 2, 16, 48)] * 2, (4, 4), (32, 32))

@@ -19,11 +19,11 @@ SWITCHES = {
     "dec_mask_none": ({"dec_mask": "none"}, {}),
     "wo_coarse_to_fine": ({"coarse_to_fine": False}, {}),
     "wo_self_sup": ({}, {"lambda_rgb": 0.0}),
-    "wo_recalib": ({}, {"use_recalib_geo": False, "use_recalib_sem": False}),
-    "wo_sem": ({}, {"use_sem": False}),
-    "wo_geo": ({}, {"use_pose": False, "use_point": False}),
+    "wo_recalib": ({}, {"lambda_recalib_geo": 0.0, "lambda_recalib_sem": 0.0}),
+    "wo_sem": ({}, {"lambda_sem": 0.0}),
+    "wo_geo": ({}, {"lambda_geo": 0.0}),
     "no_local_gaussian_skip": ({"local_gaussian_skip": False}, {}),
-    "camera_flow": ({"camera_flow": True}, {}),
+    "view_flow": ({"view_flow": "view_flow"}, {}),
 }
 # parameters a switch leaves without any signal (only the listed loss reads them)
 INACTIVE = {"wo_sem": ("sem_expand.",), "wo_dual_mask": ("decoder.mask_token",)}
@@ -174,3 +174,48 @@ def test_overfits_one_batch_with_a_fixed_mask_seed():
         first = sum(h[term] for h in history[:5]) / 5
         last = sum(h[term] for h in history[-5:]) / 5
         assert last < 0.7 * first, f"{term}: first-5 mean {first:.4f}, last-5 mean {last:.4f}"
+
+
+# the first build's flat constructor arguments of tests/models/tiny.py's network
+FIRST_BUILD_TINY = dict(
+    encoder="vit_tiny_test", image_size=[32, 32], gaussian_grid=[4, 4], num_registers=2, decoder_width=64,
+    decoder_depth=2, decoder_heads=4, camera_iterations=2, camera_trunk_depth=1, sem_children=2, app_children=2,
+    teacher_sem_dim=16, point_features=16, pretrained_encoder=None,
+)  # fmt: skip
+
+
+def _checkpoint(path, config, model) -> str:
+    state = {f"model.{k}": v for k, v in model.state_dict().items()}
+    torch.save({"hyper_parameters": {"model_config": config, "lr": 1e-3}, "state_dict": state}, path)
+    return str(path)
+
+
+def test_config_tree_rebuilds_the_model_without_the_yaml(tmp_path):
+    from unisplat.models.unisplat import load_unisplat
+
+    model = tiny_model(view_flow="view_flow", coarse_to_fine=False).eval()
+    config = model.config
+    assert config["class_path"] == "unisplat.models.unisplat.UniSplat"
+    assert config["init_args"]["encoder"]["class_path"] == "unisplat.models.encoder.MultiViewEncoder"
+    assert "image_size" not in config["init_args"]["encoder"]["init_args"]  # supplied by the model: one knob
+    again = load_unisplat(_checkpoint(tmp_path / "a.ckpt", config, model))
+    assert again.config == config
+    images = tiny_batch(b=1).images
+    with torch.no_grad():
+        torch.testing.assert_close(again.eval()(images).render_rgb, model(images).render_rgb)
+    outside = {**config, "init_args": {**config["init_args"], "decoder": {"class_path": "os.system"}}}
+    with pytest.raises(ValueError, match="outside the unisplat package"):
+        UniSplat.from_config(outside)
+
+
+def test_a_first_build_checkpoint_loads_through_the_migration(tmp_path):
+    from unisplat.models.unisplat import load_unisplat
+
+    model = tiny_model().eval()  # the same network, composed from parts
+    migrated = load_unisplat(_checkpoint(tmp_path / "old.ckpt", FIRST_BUILD_TINY, model)).eval()
+    images = tiny_batch(b=1).images
+    with torch.no_grad():
+        torch.testing.assert_close(migrated(images).render_rgb, model(images).render_rgb)
+    broken = _checkpoint(tmp_path / "bad.ckpt", {**FIRST_BUILD_TINY, "decoder_mlp": 3}, model)
+    with pytest.raises(ValueError, match="migrate_first_build cannot map.*decoder_mlp"):
+        load_unisplat(broken)

@@ -58,7 +58,7 @@ def test_tokens_shapes_gradients_and_checks():
 
 def test_model_switch_adds_the_tokens_and_they_move_the_cameras():
     batch = tiny_batch()
-    plain, flowing = tiny_model(), tiny_model(camera_flow=True)
+    plain, flowing = tiny_model(), tiny_model(view_flow="view_flow")
     assert not hasattr(plain, "view_flow") and isinstance(flowing.view_flow, ViewFlowTokens)
     flowing.eval()
     with torch.no_grad():

@@ -7,32 +7,37 @@ smooth semantic features of the plane position.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
 
 from unisplat.geometry.camera import camera_rays, encode_pose, intrinsics_from_fov
+from unisplat.models.decoder import MultiViewDecoder
+from unisplat.models.encoder import ENCODER_SIZES, MultiViewEncoder
+from unisplat.models.heads.camera import CameraHead
+from unisplat.models.heads.gaussians import ChildGaussianHead
+from unisplat.models.heads.point import DPTPointHead
 from unisplat.models.unisplat import UniSplat
 from unisplat.types import Batch, Cameras, Teacher
 
+P = functools.partial
+TINY_GRID = (4, 4)
+# the tiny network as injected parts (the unit tests' size; configs/pretrain/tiny.yaml is the CPU demo's)
 TINY_MODEL = dict(
-    encoder="vit_tiny_test",
     image_size=(32, 32),
-    gaussian_grid=(4, 4),
-    num_registers=2,
-    decoder_width=64,
-    decoder_depth=2,
-    decoder_heads=4,
-    camera_iterations=2,
-    camera_trunk_depth=1,
-    sem_children=2,
-    app_children=2,
+    encoder=P(MultiViewEncoder, **{**ENCODER_SIZES["vit_tiny_test"], "gaussian_grid": TINY_GRID}),
+    decoder=P(MultiViewDecoder, embed_dim=64, depth=2, num_heads=4),
+    camera_coarse=P(CameraHead, trunk_depth=1, iterations=2),
+    gaussian_sem=P(ChildGaussianHead, children=2),
+    gaussian_app=P(ChildGaussianHead, children=2),
+    point_head=P(DPTPointHead, features=16),
     teacher_sem_dim=16,
-    point_features=16,
 )
 
 
 def tiny_model(seed: int = 0, **overrides) -> UniSplat:
+    """The tiny UniSplat; ``overrides`` are UniSplat arguments (e.g. ``view_flow="view_flow"``)."""
     torch.manual_seed(seed)
     return UniSplat(**{**TINY_MODEL, **overrides})
 

@@ -10,6 +10,7 @@ from types import SimpleNamespace
 import pytest
 import torch
 
+from unisplat.models.decoder import MultiViewDecoder
 from unisplat.tasks.downstream import (
     DepthLoss,
     DepthTask,
@@ -23,7 +24,7 @@ from unisplat.tasks.downstream import (
 from unisplat.tasks.downstream.base import layer_scales
 from unisplat.tasks.downstream.losses import gradient_matching_loss, scale_invariant_log_loss
 
-from models.tiny import tiny_batch, tiny_model
+from models.tiny import P, tiny_batch, tiny_model
 
 
 def depth_task(freeze="encoder", head=None, **kw) -> DepthTask:
@@ -155,7 +156,7 @@ def test_a_pretrained_checkpoint_that_is_not_a_unisplat_pretraining_one_fails_na
         depth_task(pretrained=str(tmp_path / "x.ckpt"))
     with pytest.raises(FileNotFoundError, match="DepthTask: pretrained"):
         depth_task(pretrained=str(tmp_path / "missing.ckpt"))
-    other = tiny_model(decoder_width=32)  # a real pretraining checkpoint of another architecture
+    other = tiny_model(decoder=P(MultiViewDecoder, embed_dim=32, depth=2, num_heads=4))  # another architecture
     state = {f"model.{k}": t for k, t in other.state_dict().items()}
     torch.save({"state_dict": state, "hyper_parameters": {"model_config": other.config}}, tmp_path / "other.ckpt")
     with pytest.raises(ValueError, match=r"DepthTask: pretrained=.*other.ckpt.* does not fit backbone.model"):

@@ -33,7 +33,7 @@ def test_fit_from_a_pretraining_checkpoint_test_reload_and_export(tmp_path, caps
         cli = make_cli(_args(tmp_path, "depth_tiny.yaml"), run=False)
     config = cli.model.backbone.model.config
     torch.manual_seed(3)
-    pretrained = UniSplat(**config)
+    pretrained = UniSplat.from_config(config)
     state = {f"model.{k}": t for k, t in pretrained.state_dict().items()}
     torch.save({"state_dict": state, "hyper_parameters": {"model_config": config}}, tmp_path / "pre.ckpt")
 

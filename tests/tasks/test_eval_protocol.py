@@ -15,12 +15,13 @@ from unisplat.losses import UniSplatObjective
 from unisplat.tasks import PretrainTask, eval_pose
 from unisplat.tasks.eval_pose import POSE_SOURCES, PnPSettings, pnp_available, pnp_viewmats, pose_sources
 from unisplat.tasks.eval_protocol import EvalProtocolTask
-from unisplat.tasks.eval_results import build_results, results_markdown, write_run_results
+from unisplat.metrics import write_results
+from unisplat.tasks.eval_results import build_results, results_markdown
 from unisplat.tasks.eval_scores import ProtocolScores, overlap_tag
 from unisplat.models.unisplat import decode_cameras
 from unisplat.types import Gaussians
 
-from models.tiny import TINY_MODEL, tiny_model
+from models.tiny import TINY_GRID, tiny_model
 
 from .test_eval_views import random_viewmats, similar_frame
 
@@ -203,7 +204,8 @@ def protocol_options(**kw):
 
 def test_result_files_hold_every_field_and_the_paper_tables(tmp_path):
     results = build_results(perfect_scores().compute(), protocol_options(), "ckpt.ckpt", {"root": "data/x"}, {}, [])
-    json_path, md_path, markdown = write_run_results(tmp_path, results)
+    markdown = results_markdown(results)
+    json_path, md_path = write_results(tmp_path, results, markdown)
     loaded = json.loads(json_path.read_text())
     fields = ("checkpoint", "git_revision", "protocol", "data", "model_config", "recon_time_s", "source", "target")
     assert all(key in loaded for key in (*fields, "pose", "scenes", "num_scenes", "lpips"))
@@ -275,8 +277,8 @@ def test_tiny_checkpoint_evaluates_end_to_end_and_writes_both_files(trained):
     task, metrics, results = evaluate(tmp, ckpt, data)
     entries = {k: e for k, e in json.loads((tmp / "synth" / "test" / "evaluation_index.json").read_text()).items() if e}
     assert results["num_scenes"] == len(entries) == len(results["scenes"]) > 0
-    assert results["checkpoint"] == ckpt and results["model_config"]["gaussian_grid"] == list(
-        TINY_MODEL["gaussian_grid"]
+    assert results["checkpoint"] == ckpt and results["model_config"]["init_args"]["encoder"]["init_args"]["gaussian_grid"] == list(
+        TINY_GRID
     )
     assert results["protocol"]["target_scale"] == "baseline" and results["data"]["image_size"] == [32, 32]
     for split in ("source", "target"):

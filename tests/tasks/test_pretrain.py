@@ -7,15 +7,14 @@ from pathlib import Path
 import lightning as L
 import pytest
 import torch
-from torchmetrics.functional.image import peak_signal_noise_ratio
 
 from unisplat.losses import UniSplatObjective
 from unisplat.models.unisplat import load_unisplat
 from unisplat.tasks import PretrainTask
-from unisplat.tasks.pretrain import psnr_per_image, warmup_cosine
+from unisplat.tasks.pretrain import warmup_cosine
 from unisplat.types import Cameras
 
-from models.tiny import TINY_MODEL, tiny_batch, tiny_model
+from models.tiny import TINY_GRID, tiny_batch, tiny_model
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "pretrain" / "tiny.yaml"
 
@@ -31,14 +30,6 @@ def test_warmup_then_cosine_schedule():
     assert warmup_cosine(12, 4, 20, 0.1) == pytest.approx(0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi / 2)))
     assert warmup_cosine(20, 4, 20, 0.1) == pytest.approx(0.1)
     assert warmup_cosine(50, 0, 20, 0.0) == pytest.approx(0.0)
-
-
-def test_psnr_is_the_mean_over_images():
-    pred, target = torch.rand(2, 3, 3, 8, 8), torch.rand(2, 3, 3, 8, 8)
-    want = peak_signal_noise_ratio(
-        pred.flatten(0, 1), target.flatten(0, 1), data_range=1.0, reduction="none", dim=(1, 2, 3)
-    ).mean()
-    assert psnr_per_image(pred, target) == pytest.approx(float(want), rel=1e-5)
 
 
 def test_output_and_loss_ignore_the_ground_truth_cameras():
@@ -105,7 +96,7 @@ def test_fit_saves_a_checkpoint_that_reloads_and_resumes(tmp_path):
     reloaded = load_unisplat(str(last))
     for (name, p), q in zip(module.model.state_dict().items(), reloaded.state_dict().values()):
         assert torch.equal(p, q), name
-    assert reloaded.config["gaussian_grid"] == list(TINY_MODEL["gaussian_grid"])
+    assert reloaded.config == module.model.config and reloaded.gaussian_grid == TINY_GRID
     again = PretrainTask.load_from_checkpoint(
         str(last), model=tiny_model(seed=1, teacher_sem_dim=64), objective=UniSplatObjective(lambda_lpips=0.0)
     )

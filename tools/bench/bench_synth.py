@@ -14,7 +14,7 @@ import tempfile
 import time
 
 from unisplat.data.synthetic import generate_scene, write_synthetic_split
-from unisplat.models.text import build_text_encoder
+from unisplat.text import build_text_encoder
 
 
 def _rates(fn, scenes: int) -> tuple[float, float]:

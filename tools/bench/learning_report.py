@@ -56,7 +56,7 @@ ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_CONFIG = ROOT / "configs" / "pretrain" / "tiny.yaml"
 CURVE_KEYS = (
     "train/loss/total", "train/loss/l1", "train/loss/sem", "train/loss/pose", "train/loss/point",
-    "train/loss/recalib_geo", "train/loss/recalib_sem", "train/loss/recalib_geom", "train/loss/imp",
+    "train/loss/recalib_geo", "train/loss/recalib_sem", "train/loss/recalib_depth", "train/loss/imp",
     "train/psnr", "train/recalib/valid_fraction", "val/psnr", "val/loss/total", "time/elapsed_min",
 )  # fmt: skip
 # "clearly beats": PSNR ≥ +1 dB; AbsRel and rotation error ≤ 0.8× the baseline; accuracy ≥ +5 points

@@ -5,5 +5,4 @@ model:
   init_args:
     objective:
       init_args:
-        use_pose: false
-        use_point: false
+        lambda_geo: 0.0

@@ -5,5 +5,5 @@ model:
   init_args:
     objective:
       init_args:
-        use_recalib_geo: false
-        use_recalib_sem: false
+        lambda_recalib_geo: 0.0
+        lambda_recalib_sem: 0.0

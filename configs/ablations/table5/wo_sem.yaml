@@ -5,4 +5,4 @@ model:
   init_args:
     objective:
       init_args:
-        use_sem: false
+        lambda_sem: 0.0

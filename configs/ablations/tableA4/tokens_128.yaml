@@ -5,4 +5,6 @@ model:
   init_args:
     model:
       init_args:
-        gaussian_grid: [8, 16]
+        encoder:
+          init_args:
+            gaussian_grid: [8, 16]

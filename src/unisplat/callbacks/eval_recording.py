@@ -2,9 +2,8 @@
 ground truth, error maps, predicted vs ground-truth cameras and semantic predictions vs labels.
 
 Contract with the task (:class:`~unisplat.tasks.eval_protocol.EvalProtocolTask`; any LightningModule may take
-part): it declares ``keep_last_output = False`` and ``last_eval = None`` in ``__init__`` and, in ``test_step``,
-when ``keep_last_output`` is True, stores an :class:`~unisplat.tasks.eval_protocol.EvalStep` in ``last_eval``.
-The callback raises the flag only while it still wants scenes and clears both afterwards. Scenes are logged on
+part): ``test_step`` returns an :class:`~unisplat.tasks.eval_protocol.EvalStep`, which the callback reads from
+the ``outputs`` argument of ``on_test_batch_end`` (no state on the task). Scenes are logged on
 the ``scene`` timeline (one step per scene) under fixed entity paths, so the viewer scrubs through them.
 """
 
@@ -22,10 +21,7 @@ TARGET_COLOR = (60, 140, 255)
 GT_COLOR = (160, 160, 160)
 RECORDING_FILE = "eval_recording.rrd"
 
-CONTRACT = (
-    "declare `keep_last_output = False` and `last_eval = None` in __init__, and in test_step, when "
-    "`self.keep_last_output` is True, set `self.last_eval` to an EvalStep"
-)
+CONTRACT = "return an EvalStep (unisplat.tasks.eval_protocol) from test_step"
 
 
 class EvalRecording(Callback):
@@ -52,8 +48,6 @@ class EvalRecording(Callback):
         return str(self._target) if self._target is not None and self._target.is_file() else None
 
     def on_test_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
-        if not hasattr(pl_module, "keep_last_output") or not hasattr(pl_module, "last_eval"):
-            raise RuntimeError(f"EvalRecording: {type(pl_module).__name__} does not support the recording; {CONTRACT}")
         self.scenes = 0
         default_dir = getattr(pl_module, "results_path", None) or trainer.log_dir or trainer.default_root_dir
         self._target = Path(self.path or os.path.join(default_dir, RECORDING_FILE))
@@ -61,11 +55,6 @@ class EvalRecording(Callback):
             from unisplat.viz.recording import RecordingFile
 
             self._file = RecordingFile(self._target, application_id="unisplat_eval")
-
-    def on_test_batch_start(
-        self, trainer: Trainer, pl_module: LightningModule, batch: Any, batch_idx: int, dataloader_idx: int = 0
-    ) -> None:
-        pl_module.keep_last_output = self._file is not None and self.scenes < self.max_scenes
 
     def on_test_batch_end(
         self,
@@ -76,12 +65,13 @@ class EvalRecording(Callback):
         batch_idx: int,
         dataloader_idx: int = 0,
     ) -> None:
-        if not pl_module.keep_last_output:
+        if self._file is None or self.scenes >= self.max_scenes:
             return
-        step, pl_module.last_eval, pl_module.keep_last_output = pl_module.last_eval, None, False
-        if step is None:
-            raise RuntimeError(f"EvalRecording: {type(pl_module).__name__}.test_step left last_eval=None; {CONTRACT}")
-        step = _to_cpu(step)
+        if not (dataclasses.is_dataclass(outputs) and hasattr(outputs, "batch") and hasattr(outputs, "output")):
+            raise RuntimeError(
+                f"EvalRecording: {type(pl_module).__name__}.test_step returned {type(outputs).__name__}; {CONTRACT}"
+            )
+        step = _to_cpu(outputs)
         for i in range(step.batch.images.shape[0]):
             if self.scenes >= self.max_scenes:
                 break
@@ -101,8 +91,6 @@ class EvalRecording(Callback):
         self._close(publish=True)
 
     def teardown(self, trainer: Trainer, pl_module: LightningModule, stage: str) -> None:
-        if hasattr(pl_module, "keep_last_output"):
-            pl_module.keep_last_output, pl_module.last_eval = False, None
         self._close(publish=True)
 
     def _close(self, publish: bool) -> None:

@@ -1,14 +1,9 @@
 """The Rerun training view: every N steps (rank 0 only) log what the model sees and makes to an ``.rrd``.
 
-Contract with the task (the ``PretrainTask``; any LightningModule may take part):
-
-* it declares ``keep_last_output = False``, ``last_output = None`` and ``last_batch = None`` in ``__init__``;
-* in ``training_step``, when ``self.keep_last_output`` is True, it stores the step's detached
-  :class:`~unisplat.types.ModelOutput` in ``self.last_output`` and the :class:`~unisplat.types.Batch` the
-  losses saw (the context views) in ``self.last_batch``.
-
-The callback raises ``keep_last_output`` only on the steps it logs (and only on rank 0) and clears all three
-afterwards, so no other step holds an extra output in memory. Logging happens in callback hooks, never inside
+Contract with the task (the ``PretrainTask``; any LightningModule may take part): ``training_step`` returns
+``{"loss": loss, "output": ModelOutput, "batch": Batch}`` — the step's detached output and the batch the losses
+saw (the context views) — and the callback reads them from the ``outputs`` argument of ``on_train_batch_end``
+(Lightning's hook argument; no state on the task). Logging happens in callback hooks, never inside
 ``training_step`` (STYLE.md).
 """
 
@@ -31,9 +26,8 @@ FINAL_COLOR = (40, 200, 80)
 GT_COLOR = (160, 160, 160)
 
 CONTRACT = (
-    "declare `keep_last_output = False`, `last_output = None`, `last_batch = None` in __init__, and in "
-    "training_step, when `self.keep_last_output` is True, set `self.last_output = output.detach()` (the "
-    "ModelOutput) and `self.last_batch = batch.detach()` (the Batch the losses saw)"
+    'return {"loss": loss, "output": output.detach(), "batch": batch} from training_step (the ModelOutput and '
+    "the Batch the losses saw)"
 )
 
 
@@ -83,8 +77,6 @@ class RerunTrainingView(Callback):
     def setup(self, trainer: Trainer, pl_module: LightningModule, stage: str) -> None:
         if stage != "fit":
             return
-        if not hasattr(pl_module, "keep_last_output"):
-            raise RuntimeError(f"RerunTrainingView: {type(pl_module).__name__} does not support the view; {CONTRACT}")
         # trainer.log_dir broadcasts from rank 0: every rank must ask
         self._target = Path(self.path or os.path.join(trainer.log_dir or trainer.default_root_dir, "training_view.rrd"))
 
@@ -96,8 +88,6 @@ class RerunTrainingView(Callback):
 
     def on_train_batch_start(self, trainer: Trainer, pl_module: LightningModule, batch: Any, batch_idx: int) -> None:
         self._step = trainer.global_step
-        due = self._step % self.every_n_steps == 0 and self._step != self._viewed_step
-        pl_module.keep_last_output = trainer.is_global_zero and due
 
     def on_train_batch_end(
         self, trainer: Trainer, pl_module: LightningModule, outputs: Any, batch: Any, batch_idx: int
@@ -108,9 +98,9 @@ class RerunTrainingView(Callback):
         rec.set_time("step", sequence=self._step)
         if self._step % self.scalars_every_n_steps == 0:
             self._log_curves(trainer.callback_metrics, outputs)
-        if pl_module.keep_last_output:
+        if self._step % self.every_n_steps == 0 and self._step != self._viewed_step:
             self._viewed_step = self._step
-            output, view_batch = _take_last_output(pl_module)
+            output, view_batch = _step_output(pl_module, outputs)
             log_training_view(rec, output, view_batch, self.sample_index, self.max_gaussians, self.max_points)
 
     def on_validation_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
@@ -143,8 +133,6 @@ class RerunTrainingView(Callback):
         self._close(publish=True)  # a crashed run's recording is worth keeping
 
     def teardown(self, trainer: Trainer, pl_module: LightningModule, stage: str) -> None:
-        if hasattr(pl_module, "keep_last_output"):
-            pl_module.keep_last_output = False
         self._close(publish=True)
 
     def _close(self, publish: bool) -> None:
@@ -153,18 +141,16 @@ class RerunTrainingView(Callback):
             self._file: RecordingFile | None = None
 
 
-def _take_last_output(pl_module: LightningModule) -> tuple[ModelOutput, Batch]:
-    """The stored output and batch of this step (cleared afterwards), or a clear error naming the contract."""
-    output = getattr(pl_module, "last_output", None)
-    batch = getattr(pl_module, "last_batch", None)
-    pl_module.last_output, pl_module.last_batch, pl_module.keep_last_output = None, None, False
+def _step_output(pl_module: LightningModule, outputs: Any) -> tuple[ModelOutput, Batch]:
+    """The step's output and batch from ``training_step``'s return value, or a clear error naming the contract."""
+    output = outputs.get("output") if isinstance(outputs, dict) else None
+    batch = outputs.get("batch") if isinstance(outputs, dict) else None
     if not isinstance(output, ModelOutput) or not isinstance(batch, Batch):
         raise RuntimeError(
-            f"RerunTrainingView: {type(pl_module).__name__}.training_step left last_output="
-            f"{type(output).__name__} and last_batch={type(batch).__name__} (expected ModelOutput and Batch); "
-            f"{CONTRACT}"
+            f"RerunTrainingView: {type(pl_module).__name__}.training_step returned output="
+            f"{type(output).__name__} and batch={type(batch).__name__} (expected ModelOutput and Batch); {CONTRACT}"
         )
-    return output, batch
+    return output.detach(), batch
 
 
 def _is_number(v: Any) -> bool:

@@ -16,8 +16,9 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from unisplat.classes import CLASSES
+
 SCHEMA_VERSION = 1
-CLASSES: tuple[str, ...] = ("wall", "floor", "ceiling", "chair", "table", "sofa", "bed", "other")
 
 ARRAY_FIELDS = ("cams", "K", "depth", "label", "boxes", "occ")  # stored as <key>.<field>.npy
 TEACHER_ARRAYS = ("pose_enc", "points", "conf", "sem")

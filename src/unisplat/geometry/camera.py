@@ -98,6 +98,26 @@ def transform_points(T: Float[Tensor, "... 4 4"], points: Float[Tensor, "... n 3
     return out.reshape(*batch, *mid, 3)
 
 
+def unproject_pixels(
+    pixels: Float[Tensor, "... n 2"],
+    depth: Float[Tensor, "... n"],
+    Ks: Float[Tensor, "... 3 3"],
+    viewmats: Float[Tensor, "... 4 4"] | None = None,
+) -> Float[Tensor, "... n 3"]:
+    """Pixels (x, y) at camera depth z to 3-D points; world frame when ``viewmats`` is given, else camera frame.
+
+    ``pixels`` / ``depth`` broadcast against the cameras' batch dims (one point axis ``n`` after them).
+    """
+    fx, fy = Ks[..., 0, 0, None], Ks[..., 1, 1, None]
+    cx, cy = Ks[..., 0, 2, None], Ks[..., 1, 2, None]
+    x = (pixels[..., 0] - cx) / fx * depth
+    y = (pixels[..., 1] - cy) / fy * depth
+    cam = torch.stack([x, y, torch.broadcast_to(depth, x.shape)], dim=-1)  # [..., n, 3]
+    if viewmats is None:
+        return cam
+    return transform_points(closed_form_inverse_se3(viewmats), cam)
+
+
 def unproject(
     depth: Float[Tensor, "... h w"],
     Ks: Float[Tensor, "... 3 3"],
@@ -105,15 +125,34 @@ def unproject(
 ) -> Float[Tensor, "... h w 3"]:
     """Depth (camera z) to 3-D points at pixel centres; world frame when ``viewmats`` is given, else camera frame."""
     h, w = depth.shape[-2:]
-    uv = pixel_grid(h, w, device=depth.device, dtype=depth.dtype)  # [h, w, 2]
-    fx, fy = Ks[..., 0, 0, None, None], Ks[..., 1, 1, None, None]
-    cx, cy = Ks[..., 0, 2, None, None], Ks[..., 1, 2, None, None]
-    x = (uv[..., 0] - cx) / fx * depth
-    y = (uv[..., 1] - cy) / fy * depth
-    cam = torch.stack([x, y, depth], dim=-1)  # [..., h, w, 3]
-    if viewmats is None:
-        return cam
-    return transform_points(closed_form_inverse_se3(viewmats), cam)
+    uv = pixel_grid(h, w, device=depth.device, dtype=depth.dtype).reshape(h * w, 2)
+    points = unproject_pixels(uv, depth.reshape(*depth.shape[:-2], h * w), Ks, viewmats)
+    return points.reshape(*points.shape[:-2], h, w, 3)
+
+
+def camera_centres(viewmats: Float[Tensor, "... 4 4"]) -> Float[Tensor, "... 3"]:
+    """World positions of the camera centres of world-to-camera poses: −Rᵀt."""
+    R, t = viewmats[..., :3, :3], viewmats[..., :3, 3:]
+    return -(R.transpose(-1, -2) @ t)[..., 0]
+
+
+def compose_target_viewmats(
+    gt_viewmats: Float[Tensor, "b t 4 4"],
+    gt_ref: Float[Tensor, "b 4 4"],
+    pred_ref: Float[Tensor, "b 4 4"],
+    scale: Float[Tensor, "b"],
+) -> Float[Tensor, "b t 4 4"]:
+    """Target poses carried into a predicted frame: w2c_t = T₀→t(scaled) · pred_ref with T₀→t = gt_w2c_t · gt_ref⁻¹
+    and its translation times ``scale`` (the evaluation's target views, DESIGN §7)."""
+    if gt_viewmats.ndim != 4 or gt_ref.shape != (gt_viewmats.shape[0], 4, 4) or pred_ref.shape != gt_ref.shape:
+        raise ValueError(
+            f"compose_target_viewmats: need gt_viewmats [b, t, 4, 4], gt_ref and pred_ref [b, 4, 4], got "
+            f"{tuple(gt_viewmats.shape)}, {tuple(gt_ref.shape)}, {tuple(pred_ref.shape)}"
+        )
+    relative = gt_viewmats @ closed_form_inverse_se3(gt_ref)[:, None]  # [b, t, 4, 4]: T₀→t
+    relative = torch.cat([relative[..., :3, :3], relative[..., :3, 3:] * scale.view(-1, 1, 1, 1).to(relative)], -1)
+    relative = torch.cat([relative, gt_viewmats.new_tensor([0.0, 0.0, 0.0, 1.0]).expand(*relative.shape[:2], 1, 4)], -2)
+    return relative @ pred_ref[:, None].to(relative)
 
 
 def project(

@@ -1,6 +1,6 @@
 """UniSplat losses (paper §3.5, DESIGN §5.8): functional cores on plain tensors and the full objective.
 
-Importing this package registers every core and :class:`UniSplatObjective` in ``unisplat.registry.LOSSES``.
+The objective is given by class_path (``unisplat.losses.UniSplatObjective``); the cores are plain functions.
 """
 
 from unisplat.losses.geometric import iterative_pose_loss, normalised_confidence, point_loss

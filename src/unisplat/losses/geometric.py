@@ -10,10 +10,8 @@ from jaxtyping import Bool, Float
 from torch import Tensor
 
 from unisplat.losses.reduction import masked_mean
-from unisplat.registry import LOSSES
 
 
-@LOSSES.register("pose")
 def iterative_pose_loss(
     iterations: Sequence[Float[Tensor, "b v 9"]],
     target: Float[Tensor, "b v 9"],
@@ -49,7 +47,6 @@ def normalised_confidence(
     return conf / mean.clamp_min(1e-12) * mask
 
 
-@LOSSES.register("point")
 def point_loss(
     points: Float[Tensor, "b v h w 3"],
     conf: Float[Tensor, "b v h w"],

@@ -17,7 +17,6 @@ from torch import Tensor
 
 from unisplat.geometry.camera import decode_pose, transform_points
 from unisplat.losses.reduction import masked_mean
-from unisplat.registry import LOSSES
 
 
 def teacher_depth(
@@ -47,7 +46,6 @@ def geometry_richness(
     return target.reshape(b, v, 1, h, w), valid.reshape(b, v, 1, h, w)
 
 
-@LOSSES.register("importance")
 def importance_loss(
     importance: Float[Tensor, "b v 1 h w"], target: Float[Tensor, "b v 1 h w"], valid: Bool[Tensor, "b v 1 h w"]
 ) -> Float[Tensor, ""]:

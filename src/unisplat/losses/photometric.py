@@ -14,7 +14,6 @@ from jaxtyping import Float
 from torch import Tensor, nn
 
 from unisplat.metrics.perceptual import build_lpips, lpips_distance, vgg_weights_path
-from unisplat.registry import LOSSES
 
 
 def _check_pair(name: str, pred: Tensor, target: Tensor) -> None:
@@ -25,7 +24,6 @@ def _check_pair(name: str, pred: Tensor, target: Tensor) -> None:
         )
 
 
-@LOSSES.register("photometric_l1")
 def photometric_l1(
     rendered: Float[Tensor, "b v 3 h w"], images: Float[Tensor, "b v 3 h w"]
 ) -> Float[Tensor, ""]:
@@ -34,7 +32,6 @@ def photometric_l1(
     return (rendered - images).abs().mean()
 
 
-@LOSSES.register("lpips")
 def lpips_loss(
     net: nn.Module, rendered: Float[Tensor, "b v 3 h w"], images: Float[Tensor, "b v 3 h w"]
 ) -> Float[Tensor, ""]:

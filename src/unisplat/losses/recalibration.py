@@ -24,7 +24,6 @@ from torch import Tensor
 from unisplat.geometry.camera import project
 from unisplat.losses.reduction import masked_mean
 from unisplat.losses.semantic import cosine_distance
-from unisplat.registry import LOSSES
 
 RecalibMode = Literal["cross", "same"]
 RECALIB_MODES = ("cross", "same")
@@ -111,7 +110,6 @@ def recalibration_sem_from(reproj: Reprojection, rendered_sem: Float[Tensor, "b 
     return masked_mean(cosine_distance(reproj.at_source(sem), reproj.sample(sem)), reproj.valid)
 
 
-@LOSSES.register("recalibration_geo")
 def recalibration_geo(
     points: Float[Tensor, "b v h w 3"],
     viewmats: Float[Tensor, "b v 4 4"],
@@ -127,7 +125,6 @@ def recalibration_geo(
     return recalibration_geo_from(reproj, rendered_rgb, images), reproj.valid_fraction
 
 
-@LOSSES.register("recalibration_sem")
 def recalibration_sem(
     points: Float[Tensor, "b v h w 3"],
     viewmats: Float[Tensor, "b v 4 4"],
@@ -142,7 +139,6 @@ def recalibration_sem(
     return recalibration_sem_from(reproj, rendered_sem), reproj.valid_fraction
 
 
-@LOSSES.register("recalibration_depth")
 def recalibration_depth(
     points: Float[Tensor, "b v h w 3"],
     viewmats: Float[Tensor, "b v 4 4"],

@@ -8,7 +8,6 @@ from jaxtyping import Bool, Float
 from torch import Tensor
 
 from unisplat.losses.reduction import masked_mean
-from unisplat.registry import LOSSES
 
 ZERO_NORM_EPS = 1e-6  # teacher features with a smaller L2 norm carry no label and are masked
 
@@ -18,7 +17,6 @@ def cosine_distance(a: Float[Tensor, "*batch c h w"], b: Float[Tensor, "*batch c
     return 1.0 - F.cosine_similarity(a, b, dim=-3, eps=1e-8)
 
 
-@LOSSES.register("semantic_distillation")
 def semantic_distillation(
     rendered: Float[Tensor, "b v c h w"], teacher: Float[Tensor, "b v c h w"]
 ) -> tuple[Float[Tensor, ""], Bool[Tensor, "b v h w"]]:

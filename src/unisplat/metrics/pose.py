@@ -19,9 +19,9 @@ from torchmetrics.utilities import dim_zero_cat
 
 from unisplat.geometry.camera import relative_viewmats
 from unisplat.metrics._samples import expand_sample_mask
+from unisplat.overlap import OVERLAP_TAGS
 
 AUC_THRESHOLDS = (5.0, 10.0, 20.0)
-OVERLAP_TAGS = ("small", "medium", "large")
 
 
 def _angle_deg(sin: Tensor, cos: Tensor) -> Tensor:

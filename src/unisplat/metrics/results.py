@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from unisplat.files import write_text_atomic
+from unisplat.overlap import OVERLAP_TAGS
 
 MISSING = "–"
 UNAVAILABLE = "unavailable"
@@ -36,7 +37,6 @@ SEMANTIC_RECONSTRUCTION_COLUMNS = (
     ("Target View NVS", "LPIPS ↓", "target.nvs.lpips", 4, ""),
 )
 NVS_METRICS = (("PSNR ↑", "psnr"), ("SSIM ↑", "ssim"), ("LPIPS ↓", "lpips"))
-OVERLAP_GROUPS = ("small", "medium", "large")
 
 
 def to_jsonable(value: Any) -> Any:
@@ -141,7 +141,7 @@ def _grouped_table(
 def pose_auc_table(
     rows: Mapping[str, Mapping[str, Any]],
     thresholds: Sequence[float] = (5, 10, 20),
-    groups: Sequence[str] = (*OVERLAP_GROUPS, "overall"),
+    groups: Sequence[str] = (*OVERLAP_TAGS, "overall"),
     title: str = "Relative pose AUC (Tables 3 / A3 layout)",
     notes: Sequence[str] = (),
 ) -> str:
@@ -171,7 +171,7 @@ def pose_auc_table(
 
 def nvs_overlap_table(
     rows: Mapping[str, Mapping[str, Any]],
-    groups: Sequence[str] = (*OVERLAP_GROUPS, "average"),
+    groups: Sequence[str] = (*OVERLAP_TAGS, "average"),
     title: str = "Novel view synthesis by overlap (Table A1 layout)",
     notes: Sequence[str] = (),
 ) -> str:

@@ -16,9 +16,10 @@ from torch import Tensor
 from torchmetrics import Metric
 from torchmetrics.functional.classification import multiclass_confusion_matrix
 
+from unisplat.classes import CLASSES
 from unisplat.metrics._samples import expand_sample_mask
 
-OVSS_CLASSES = ("wall", "floor", "ceiling", "chair", "table", "sofa", "bed", "other")
+OVSS_CLASSES = CLASSES  # the LSM protocol's prompts are the built-in class list
 
 
 def ovss_predict(

@@ -1,7 +1,7 @@
 """The UniSplat network and its parts. Importing it registers the encoders and heads.
 
 ``UniSplat``, ``load_unisplat`` and ``decode_cameras`` load on first access, so light users of the
-package (e.g. ``unisplat.models.text``) do not import the renderer.
+package do not import the renderer.
 """
 
 from typing import Any

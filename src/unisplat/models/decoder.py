@@ -15,6 +15,8 @@ from jaxtyping import Bool, Float
 from torch import Tensor, nn
 
 from unisplat.models.attention import AlternatingAttention, grid_sincos, init_weights
+from unisplat.composition import records_init
+from unisplat.registry import DECODERS
 from unisplat.models.encoder import EncoderOutput
 
 
@@ -34,6 +36,8 @@ def default_out_layers(depth: int, n: int = 4) -> list[int]:
     return [-(-(i + 1) * depth // n) - 1 for i in range(n)]
 
 
+@DECODERS.register("multiview")
+@records_init
 class MultiViewDecoder(nn.Module):
     """Decoder over the full patch grid.
 

@@ -23,6 +23,7 @@ from unisplat.models.attention import (
     interpolate_pos_embed,
     patch_grid_hw,
 )
+from unisplat.composition import records_init
 from unisplat.registry import ENCODERS
 from unisplat.safeload import load_state_dict
 
@@ -69,15 +70,17 @@ def gather_visible(
     return index, valid
 
 
+@records_init
 class MultiViewEncoder(nn.Module):
     """Multi-view ViT with camera, register and Gaussian latent tokens and alternating attention.
 
     Args:
+        image_size: (H, W) the positional embedding is made for (other sizes interpolate it); a composed
+            model supplies its own.
         embed_dim: token width D.
         depth: number of blocks, alternating frame (even) and global (odd) attention.
         num_heads: attention heads.
         patch_size: patch side in pixels.
-        image_size: (H, W) the positional embedding is made for (other sizes interpolate it).
         gaussian_grid: (g_h, g_w); N_g = g_h·g_w Gaussian latent tokens per view, token i tied to cell i.
         num_registers: register tokens per view.
         mlp_ratio: MLP hidden width / D.
@@ -88,11 +91,11 @@ class MultiViewEncoder(nn.Module):
 
     def __init__(
         self,
+        image_size: tuple[int, int] = (256, 256),
         embed_dim: int = 1024,
         depth: int = 24,
         num_heads: int = 16,
         patch_size: int = 16,
-        image_size: tuple[int, int] = (256, 256),
         gaussian_grid: tuple[int, int] = (16, 16),
         num_registers: int = 4,
         mlp_ratio: float = 4.0,
@@ -247,11 +250,9 @@ def load_pretrained_vit(encoder: MultiViewEncoder, path: str) -> dict[str, list[
     return {"loaded": loaded, "skipped": skipped}
 
 
-# Registered sizes; keyword arguments of the factory override any entry (e.g. ``image_size``, ``gaussian_grid``).
+# Registered sizes (timm-style presets); keyword arguments of the factory override any entry (e.g. ``gaussian_grid``).
 ENCODER_SIZES: dict[str, dict] = {
-    "vit_tiny_test": dict(
-        embed_dim=96, depth=4, num_heads=4, patch_size=8, image_size=(64, 64), gaussian_grid=(8, 8), num_registers=2
-    ),
+    "vit_tiny_test": dict(embed_dim=96, depth=4, num_heads=4, patch_size=8, gaussian_grid=(8, 8), num_registers=2),
     "vit_small": dict(embed_dim=384, depth=12, num_heads=6, patch_size=16),
     "vit_base": dict(embed_dim=768, depth=12, num_heads=12, patch_size=16),
     "vit_large": dict(embed_dim=1024, depth=24, num_heads=16, patch_size=16),
@@ -259,8 +260,8 @@ ENCODER_SIZES: dict[str, dict] = {
 
 
 def _register_size(name: str) -> None:
-    def factory(**overrides) -> MultiViewEncoder:
-        return MultiViewEncoder(**{**ENCODER_SIZES[name], **overrides})
+    def factory(image_size: tuple[int, int] = (256, 256), **overrides) -> MultiViewEncoder:
+        return MultiViewEncoder(image_size, **{**ENCODER_SIZES[name], **overrides})
 
     factory.__name__ = factory.__qualname__ = name
     factory.__doc__ = f"The ``{name}`` encoder: {ENCODER_SIZES[name]} (keyword arguments override)."

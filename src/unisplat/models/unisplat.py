@@ -10,14 +10,16 @@ gradient only into β (the importance scores), so L_imp cannot move the coarse g
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import os
-from typing import Any
+from typing import Any, Callable
 
 import torch
 import torch.nn.functional as F
 from jaxtyping import Bool, Float
 from torch import Tensor, nn
 
+from unisplat.composition import build_value, class_path, is_tree, part_factory, part_tree, plain, resolve_class
 from unisplat.geometry.camera import decode_pose
 from unisplat.models.attention import patch_grid_hw
 from unisplat.models.decoder import DecoderOutput, MultiViewDecoder
@@ -34,13 +36,17 @@ from unisplat.models.masking import (
     mask_generator,
     patch_importance,
 )
+from unisplat.models.encoder import MultiViewEncoder
 from unisplat.models.heads.view_flow import ViewFlowTokens
-from unisplat.registry import ENCODERS
+from unisplat.registry import DECODERS, ENCODERS, HEADS, RENDERERS, Registry
 from unisplat.render import SplatRenderer
 from unisplat.safeload import load_torch_file
 from unisplat.types import Cameras, Gaussians, ModelOutput, RenderOutput
 
 VIEW_CHANNELS = ("rgb", "depth", "sem", "sem_expanded")
+# the injected parts (factories the model calls with what they must agree on) and the renderer object
+PART_NAMES = ("encoder", "decoder", "camera_coarse", "camera_final", "gaussian_coarse", "gaussian_anchor",
+              "gaussian_sem", "gaussian_app", "point_head", "view_flow")  # fmt: skip
 
 
 def decode_cameras(enc: Float[Tensor, "b v 9"], image_hw: tuple[int, int]) -> Cameras:
@@ -51,124 +57,139 @@ def decode_cameras(enc: Float[Tensor, "b v 9"], image_hw: tuple[int, int]) -> Ca
 
 
 class UniSplat(nn.Module):
-    """UniSplat: multi-view ViT encoder + multi-head decoder with Gaussian, camera and point heads.
+    """UniSplat: multi-view ViT encoder + multi-head decoder with Gaussian, camera and point heads (paper §3).
+
+    Every part is injected: a registry name (``vit_small``, ``camera``, ``torch`` …) or a ``class_path`` with
+    its own ``init_args``. The model supplies what parts must agree on — the image size to the encoder, each
+    head's input width, the encoder's Gaussian grid and ``init_depth`` to the coarse Gaussian head, the anchor
+    head's ``sem_dim`` to the child heads — so each knob lives once. :attr:`config` is the class-path tree of
+    the built model; :meth:`from_config` rebuilds it (checkpoints, :func:`load_unisplat`).
 
     Args:
-        encoder: registered encoder name (``vit_tiny_test``, ``vit_small``, ``vit_base``, ``vit_large``).
-        image_size: (H, W) of the input views.
-        patch_size: patch side; None keeps the encoder's (16; 8 for ``vit_tiny_test``).
-        encoder_width: encoder token width; None keeps the registered size's.
-        encoder_depth: encoder blocks (alternating frame/global); None keeps the registered size's.
-        encoder_heads: encoder attention heads; None keeps the registered size's.
-        num_registers: register tokens per view.
-        gaussian_grid: (g_h, g_w) grid of Gaussian latent tokens per view, N_g = g_h·g_w (Table A4).
-        decoder_width: decoder width.
-        decoder_depth: decoder blocks (alternating frame/global).
-        decoder_heads: decoder attention heads.
-        camera_iterations: refinement iterations of both camera heads.
-        camera_trunk_depth: attention blocks per iteration in each camera head.
-        sem_children: K_s, semantic Gaussians per anchor.
-        app_children: K_a, appearance Gaussians per semantic Gaussian.
+        image_size: (H, W) of the input views (the encoder's positional grid, the flow tokens).
+        encoder: the multi-view ViT, ``(image_size) -> MultiViewEncoder`` (``ENCODERS`` name or class_path).
+        decoder: ``(encoder width) -> MultiViewDecoder`` (``DECODERS`` name or class_path).
+        camera_coarse: ``(encoder width) -> CameraHead`` on the encoder's camera tokens (C_coarse).
+        camera_final: ``(decoder width) -> CameraHead`` on the decoder's camera tokens (C_final); None = the
+            same factory as ``camera_coarse``.
+        gaussian_coarse: ``(encoder width, Gaussian grid, init_depth) -> CoarseGaussianHead`` (G_geo).
+        gaussian_anchor: ``(decoder width) -> AnchorGaussianHead`` (G_anchor; its ``sem_dim`` is γ's width).
+        gaussian_sem: ``(decoder width, sem_dim) -> ChildGaussianHead`` (G_sem, K_s = its ``children``).
+        gaussian_app: ``(decoder width, sem_dim) -> ChildGaussianHead`` (G_app, K_a = its ``children``).
+        point_head: ``(decoder width, decoder layers, init_depth) -> DPTPointHead``.
+        renderer: the Gaussian renderer (``RENDERERS`` name or a ``SplatRenderer`` with its RasterSettings).
+        view_flow: ``(image_size, (encoder width, decoder width)) -> ViewFlowTokens`` added to the camera
+            tokens of both camera heads (an aid for short runs, the tiny CPU config); None = off (the paper).
         enc_mask: encoder mask type ``random`` | ``croco`` | ``none`` (Table 8).
         enc_mask_ratio: ρ_e (for ``croco`` the ratio of views ≥ 1; CroCo uses 0.9).
         dec_mask: decoder mask type ``geometry`` (top-ρ_d patches of J) | ``none`` (Table 8).
         dec_mask_ratio: ρ_d, the fraction of each view's encoder-visible patches the decoder loses.
-        coarse_to_fine: anchor → semantic → appearance Gaussians; False renders G_anchor for everything (Table 5).
+        coarse_to_fine: anchor → semantic → appearance Gaussians; False renders G_anchor for everything (Table 5)
+            and builds no child heads.
         local_gaussian_skip: add to each decoder Gaussian token the mean decoder patch token of its grid cell
             before the anchor head (the tokens are tied to the pixel grid, DESIGN §5.2; speeds up learning).
-        camera_flow: add cross-view flow tokens (where each view's patches are found in view 0,
-            :mod:`~unisplat.models.heads.view_flow`) to the camera tokens of both camera heads; an aid for short runs
-            (the tiny CPU config), off in the paper configuration.
-        camera_flow_temperature: softmax temperature of the flow tokens' patch matching.
-        sem_dim: width of the rendered semantic field S (γ).
         teacher_sem_dim: width the 1×1 conv expands S to (the teacher's feature dimension).
         init_depth: depth of every G_geo centre and of the point head's prior at init (the scene scale the
             teacher's points live in).
-        point_features: width of the DPT fusion path.
-        grad_checkpointing: activation checkpointing in encoder and decoder blocks.
-        pretrained_encoder: local ViT checkpoint (timm/MAE naming) loaded into the encoder.
     """
 
     def __init__(
         self,
-        encoder: str = "vit_large",
         image_size: tuple[int, int] = (256, 256),
-        patch_size: int | None = None,
-        encoder_width: int | None = None,
-        encoder_depth: int | None = None,
-        encoder_heads: int | None = None,
-        num_registers: int = 4,
-        gaussian_grid: tuple[int, int] = (16, 16),
-        decoder_width: int = 512,
-        decoder_depth: int = 8,
-        decoder_heads: int = 8,
-        camera_iterations: int = 4,
-        camera_trunk_depth: int = 4,
-        sem_children: int = 10,
-        app_children: int = 10,
+        encoder: str | Callable[[tuple[int, int]], MultiViewEncoder] = "vit_large",
+        decoder: str | Callable[[int], MultiViewDecoder] = "multiview",
+        camera_coarse: str | Callable[[int], CameraHead] = "camera",
+        camera_final: str | Callable[[int], CameraHead] | None = None,
+        gaussian_coarse: str | Callable[[int, tuple[int, int], float], CoarseGaussianHead] = "gaussian_coarse",
+        gaussian_anchor: str | Callable[[int], AnchorGaussianHead] = "gaussian_anchor",
+        gaussian_sem: str | Callable[[int, int], ChildGaussianHead] = "gaussian_child",
+        gaussian_app: str | Callable[[int, int], ChildGaussianHead] = "gaussian_child",
+        point_head: str | Callable[[int, int, float], DPTPointHead] = "dpt_point",
+        renderer: str | SplatRenderer = "torch",
+        view_flow: str | Callable[[tuple[int, int], tuple[int, ...]], ViewFlowTokens] | None = None,
         enc_mask: EncoderMaskKind = "random",
         enc_mask_ratio: float = 0.5,
         dec_mask: DecoderMaskKind = "geometry",
         dec_mask_ratio: float = 0.5,
         coarse_to_fine: bool = True,
         local_gaussian_skip: bool = True,
-        camera_flow: bool = False,
-        camera_flow_temperature: float = 0.02,
-        sem_dim: int = 64,
         teacher_sem_dim: int = 512,
         init_depth: float = 2.5,
-        point_features: int = 256,
-        grad_checkpointing: bool = False,
-        pretrained_encoder: str | None = None,
     ) -> None:
         super().__init__()
-        self.config = _plain({k: v for k, v in locals().items() if k not in ("self", "__class__")})
         if enc_mask not in ENCODER_MASKS:
             raise ValueError(f"UniSplat: enc_mask must be one of {ENCODER_MASKS}, got {enc_mask!r}")
         if dec_mask not in DECODER_MASKS:
             raise ValueError(f"UniSplat: dec_mask must be one of {DECODER_MASKS}, got {dec_mask!r}")
+        if init_depth <= 0:
+            raise ValueError(f"UniSplat: init_depth must be > 0, got {init_depth}")
         self.image_size = (int(image_size[0]), int(image_size[1]))
-        self.gaussian_grid = (int(gaussian_grid[0]), int(gaussian_grid[1]))
         self.enc_mask, self.enc_mask_ratio = enc_mask, float(enc_mask_ratio)
         self.dec_mask, self.dec_mask_ratio = dec_mask, float(dec_mask_ratio)
-        self.coarse_to_fine, self.local_gaussian_skip = coarse_to_fine, local_gaussian_skip
-        overrides = dict(embed_dim=encoder_width, depth=encoder_depth, num_heads=encoder_heads, patch_size=patch_size)
-        self.encoder = ENCODERS.build(
-            encoder,
-            **{k: v for k, v in overrides.items() if v is not None},
-            image_size=self.image_size,
-            gaussian_grid=self.gaussian_grid,
-            num_registers=num_registers,
-            grad_checkpointing=grad_checkpointing,
-            pretrained=pretrained_encoder,
-        )
-        self.patch_size = self.encoder.patch_size
+        self.coarse_to_fine, self.local_gaussian_skip = bool(coarse_to_fine), bool(local_gaussian_skip)
+        self.teacher_sem_dim, self.init_depth = int(teacher_sem_dim), float(init_depth)
+        self._supplied: dict[str, int] = {}
+        self.encoder = self._part("encoder", ENCODERS, encoder, self.image_size)
+        self.patch_size, self.gaussian_grid = self.encoder.patch_size, self.encoder.gaussian_grid
         self.grid_hw = patch_grid_hw(self.image_size, self.patch_size, "UniSplat")
-        self.decoder = MultiViewDecoder(
-            self.encoder.embed_dim, decoder_width, decoder_depth, decoder_heads, grad_checkpointing=grad_checkpointing
-        )
-        self._build_heads(camera_trunk_depth, camera_iterations, sem_children, app_children, sem_dim, init_depth)
-        channels = [point_features * m for m in (1, 2, 4, 4)][: len(self.decoder.out_layers)]
-        self.point_head = DPTPointHead(decoder_width, point_features, channels, prior_depth=init_depth)
-        self.sem_expand = nn.Conv2d(sem_dim, teacher_sem_dim, 1)
-        self.renderer = SplatRenderer()
-        self.camera_flow = camera_flow
-        if camera_flow:
-            dims = (self.encoder.embed_dim, self.decoder.embed_dim)
-            self.view_flow = ViewFlowTokens(self.image_size, dims, temperature=camera_flow_temperature)
-
-    def _build_heads(
-        self, trunk_depth: int, iterations: int, sem_children: int, app_children: int, sem_dim: int, init_depth: float
-    ) -> None:
-        """Camera heads on encoder/decoder camera tokens and the Gaussian heads (children only with coarse-to-fine)."""
-        d_enc, d_dec = self.encoder.embed_dim, self.decoder.embed_dim
-        self.camera_coarse = CameraHead(d_enc, trunk_depth, _heads(d_enc), iterations)
-        self.gaussian_coarse = CoarseGaussianHead(d_enc, self.gaussian_grid, init_depth=init_depth)
-        self.camera_final = CameraHead(d_dec, trunk_depth, _heads(d_dec), iterations)
-        self.gaussian_anchor = AnchorGaussianHead(d_dec, sem_dim=sem_dim)
+        d_enc = self.encoder.embed_dim
+        self.decoder = self._part("decoder", DECODERS, decoder, d_enc)
+        d_dec = self.decoder.embed_dim
+        self.camera_coarse = self._part("camera_coarse", HEADS, camera_coarse, d_enc)
+        self.camera_final = self._part("camera_final", HEADS, camera_coarse if camera_final is None else camera_final, d_dec)
+        self.gaussian_coarse = self._part("gaussian_coarse", HEADS, gaussian_coarse, d_enc, self.gaussian_grid, self.init_depth)
+        self.gaussian_anchor = self._part("gaussian_anchor", HEADS, gaussian_anchor, d_dec)
+        sem_dim = self.gaussian_anchor.sem_dim
         if self.coarse_to_fine:
-            self.gaussian_sem = ChildGaussianHead(d_dec, sem_children, sem_dim=sem_dim)
-            self.gaussian_app = ChildGaussianHead(d_dec, app_children, sem_dim=sem_dim)
+            self.gaussian_sem = self._part("gaussian_sem", HEADS, gaussian_sem, d_dec, sem_dim)
+            self.gaussian_app = self._part("gaussian_app", HEADS, gaussian_app, d_dec, sem_dim)
+        self.point_head = self._part("point_head", HEADS, point_head, d_dec, len(self.decoder.out_layers), self.init_depth)
+        self.sem_expand = nn.Conv2d(sem_dim, self.teacher_sem_dim, 1)
+        self.renderer = RENDERERS.build(renderer) if isinstance(renderer, str) else renderer
+        if not isinstance(self.renderer, SplatRenderer):
+            raise TypeError(f"UniSplat: renderer must be a RENDERERS name or a SplatRenderer, got {type(renderer).__name__}")
+        self.camera_flow = view_flow is not None
+        if self.camera_flow:
+            self.view_flow = self._part("view_flow", HEADS, view_flow, self.image_size, (d_enc, d_dec))
+
+    def _part(self, name: str, registry: Registry, factory: Any, *supplied: Any) -> nn.Module:
+        """Build part ``name`` from a registry name or a factory, giving it the ``supplied`` arguments."""
+        build = registry.get(factory) if isinstance(factory, str) else factory
+        if not callable(build):
+            raise TypeError(f"UniSplat: {name} must be a {registry.name} name or a class_path factory, got {factory!r}")
+        part = build(*supplied)
+        if not isinstance(part, nn.Module):
+            raise TypeError(f"UniSplat: {name} built a {type(part).__name__}, expected an nn.Module")
+        self._supplied[name] = len(supplied)
+        return part
+
+    @property
+    def config(self) -> dict[str, Any]:
+        """The class-path tree of this model: rebuilds it with :meth:`from_config` (without the YAML)."""
+        parts: dict[str, Any] = {}
+        for name, count in self._supplied.items():
+            part = getattr(self, name)
+            supplied = list(inspect.signature(type(part).__init__).parameters)[1 : 1 + count]
+            drop = {"pretrained": None} if "pretrained" in getattr(part, "init_args", {}) else None
+            parts[name] = part_tree(part, supplied, drop)
+        knobs = {
+            "image_size": self.image_size, "enc_mask": self.enc_mask, "enc_mask_ratio": self.enc_mask_ratio,
+            "dec_mask": self.dec_mask, "dec_mask_ratio": self.dec_mask_ratio, "coarse_to_fine": self.coarse_to_fine,
+            "local_gaussian_skip": self.local_gaussian_skip, "teacher_sem_dim": self.teacher_sem_dim,
+            "init_depth": self.init_depth, "view_flow": None,
+        }  # fmt: skip
+        args = {**plain(knobs), **parts, "renderer": part_tree(self.renderer)}
+        return {"class_path": class_path(self), "init_args": args}
+
+    @classmethod
+    def from_config(cls, config: dict[str, Any]) -> "UniSplat":
+        """Rebuild a model from its :attr:`config` tree (parts by class_path inside the unisplat package)."""
+        if not is_tree(config) or resolve_class(config["class_path"], "UniSplat.from_config") is not cls:
+            raise ValueError(f"UniSplat.from_config: expected a tree with class_path {class_path(cls)}, got {str(config)[:200]}")
+        args = dict(config.get("init_args") or {})
+        factories = {k: part_factory(v, f"UniSplat.{k}") for k, v in args.items() if k in PART_NAMES}
+        objects = {k: build_value(v, f"UniSplat.{k}") for k, v in args.items() if k not in PART_NAMES}
+        return cls(**objects, **factories)
 
     def masks(self, b: int, v: int, device: torch.device, mask_seed: int | None) -> Bool[Tensor, "b v p"]:
         """The encoder mask of this step (all False in eval mode)."""
@@ -311,20 +332,66 @@ class UniSplat(nn.Module):
         return x.reshape(b, v, -1, h // 2, w // 2)
 
 
-def _heads(dim: int) -> int:
-    """Attention heads for a camera-head trunk: 64-wide heads where possible, else the largest divisor ≤ 8."""
-    if dim % 64 == 0:
-        return dim // 64
-    return next(h for h in range(8, 0, -1) if dim % h == 0)
+# Constructor arguments of the first build's UniSplat (30 flat knobs), which `migrate_first_build` maps.
+FIRST_BUILD_KEYS = frozenset((
+    "encoder", "image_size", "patch_size", "encoder_width", "encoder_depth", "encoder_heads", "num_registers",
+    "gaussian_grid", "decoder_width", "decoder_depth", "decoder_heads", "camera_iterations", "camera_trunk_depth",
+    "sem_children", "app_children", "enc_mask", "enc_mask_ratio", "dec_mask", "dec_mask_ratio", "coarse_to_fine",
+    "local_gaussian_skip", "camera_flow", "camera_flow_temperature", "sem_dim", "teacher_sem_dim", "init_depth",
+    "point_features", "grad_checkpointing", "pretrained_encoder",
+))  # fmt: skip
 
 
-def _plain(obj: Any) -> Any:
-    """Tuples to lists so the configuration is plain YAML/JSON."""
-    if isinstance(obj, (tuple, list)):
-        return [_plain(o) for o in obj]
-    if isinstance(obj, dict):
-        return {k: _plain(o) for k, o in obj.items()}
-    return obj
+def migrate_first_build(config: dict[str, Any]) -> dict[str, Any]:
+    """The class-path tree of a first-build ``model_config`` (flat knobs): the same network, parameter for
+    parameter (the state-dict keys did not change)."""
+    from unisplat.models.encoder import ENCODER_SIZES
+
+    unknown = sorted(set(config) - FIRST_BUILD_KEYS)
+    if unknown:
+        raise ValueError(f"migrate_first_build: keys {unknown} are not first-build UniSplat arguments")
+    c = {**_first_build_defaults(), **config}
+    if c["encoder"] not in ENCODER_SIZES:
+        raise ValueError(f"migrate_first_build: encoder {c['encoder']!r} is not one of {sorted(ENCODER_SIZES)}")
+    encoder = {k: v for k, v in ENCODER_SIZES[c["encoder"]].items()}
+    for old, new in (("encoder_width", "embed_dim"), ("encoder_depth", "depth"), ("encoder_heads", "num_heads"),
+                     ("patch_size", "patch_size")):  # fmt: skip
+        if c[old] is not None:
+            encoder[new] = c[old]
+    encoder.update(gaussian_grid=c["gaussian_grid"], num_registers=c["num_registers"],
+                   grad_checkpointing=c["grad_checkpointing"])  # fmt: skip
+    tree = lambda path, **args: {"class_path": path, "init_args": plain(args)}  # noqa: E731
+    camera = tree("unisplat.models.heads.camera.CameraHead", trunk_depth=c["camera_trunk_depth"],
+                  iterations=c["camera_iterations"])  # fmt: skip
+    args = {
+        "image_size": plain(c["image_size"]),
+        "encoder": tree("unisplat.models.encoder.MultiViewEncoder", **encoder),
+        "decoder": tree("unisplat.models.decoder.MultiViewDecoder", embed_dim=c["decoder_width"],
+                        depth=c["decoder_depth"], num_heads=c["decoder_heads"],
+                        grad_checkpointing=c["grad_checkpointing"]),
+        "camera_coarse": camera,
+        "camera_final": None,  # the same head as camera_coarse
+        "gaussian_anchor": tree("unisplat.models.heads.gaussians.AnchorGaussianHead", sem_dim=c["sem_dim"]),
+        "gaussian_sem": tree("unisplat.models.heads.gaussians.ChildGaussianHead", children=c["sem_children"]),
+        "gaussian_app": tree("unisplat.models.heads.gaussians.ChildGaussianHead", children=c["app_children"]),
+        "point_head": tree("unisplat.models.heads.point.DPTPointHead", features=c["point_features"]),
+        "view_flow": tree("unisplat.models.heads.view_flow.ViewFlowTokens", temperature=c["camera_flow_temperature"])
+        if c["camera_flow"] else None,
+        **{k: c[k] for k in ("enc_mask", "enc_mask_ratio", "dec_mask", "dec_mask_ratio", "coarse_to_fine",
+                             "local_gaussian_skip", "teacher_sem_dim", "init_depth")},
+    }  # fmt: skip
+    return {"class_path": class_path(UniSplat), "init_args": args}
+
+
+def _first_build_defaults() -> dict[str, Any]:
+    return dict(
+        encoder="vit_large", image_size=(256, 256), patch_size=None, encoder_width=None, encoder_depth=None,
+        encoder_heads=None, num_registers=4, gaussian_grid=(16, 16), decoder_width=512, decoder_depth=8,
+        decoder_heads=8, camera_iterations=4, camera_trunk_depth=4, sem_children=10, app_children=10,
+        enc_mask="random", enc_mask_ratio=0.5, dec_mask="geometry", dec_mask_ratio=0.5, coarse_to_fine=True,
+        local_gaussian_skip=True, camera_flow=False, camera_flow_temperature=0.02, sem_dim=64,
+        teacher_sem_dim=512, init_depth=2.5, point_features=256, grad_checkpointing=False, pretrained_encoder=None,
+    )
 
 
 def load_unisplat(
@@ -334,25 +401,41 @@ def load_unisplat(
     trust: bool = False,
     trust_hint: str = "pass trust=True to load_unisplat",
 ) -> UniSplat:
-    """Rebuild a :class:`UniSplat` from a Lightning checkpoint of :class:`~unisplat.tasks.PretrainTask`.
-
-    The checkpoint's hyper-parameters hold ``model_config`` (the network's constructor arguments); the
-    weights are those under ``model.`` in its state dict. The file is read without running code from it
+    """Rebuild a :class:`UniSplat` from a Lightning checkpoint of :class:`~unisplat.tasks.PretrainTask`, without
+    the YAML: ``hyper_parameters['model_config']`` is the model's class-path tree (:attr:`UniSplat.config`), the
+    weights are those under ``model.`` in its state dict. A first-build checkpoint (flat ``model_config``
+    knobs) is migrated with :func:`migrate_first_build`. The file is read without running code from it
     (:func:`unisplat.safeload.load_torch_file`); ``trust=True`` (the user's explicit word, named by
-    ``trust_hint`` in the refusal) allows full unpickling of a checkpoint that needs it.
+    ``trust_hint`` in the refusal) allows full unpickling of a checkpoint that needs it. This is the one place
+    a UniSplat checkpoint is loaded.
     """
     if not os.path.isfile(checkpoint):
         raise FileNotFoundError(f"load_unisplat: no checkpoint file at {checkpoint!r}")
     ckpt = load_torch_file(checkpoint, map_location, trust=trust, trust_hint=trust_hint)
-    config = ckpt.get("hyper_parameters", {}).get("model_config")
-    if config is None:
+    hparams = ckpt.get("hyper_parameters", {}) if isinstance(ckpt, dict) else {}
+    config = hparams.get("model_config")
+    if config is None or "state_dict" not in ckpt:
         raise KeyError(
-            f"load_unisplat: {checkpoint!r} has no hyper_parameters['model_config'] (not a PretrainTask checkpoint?)"
+            f"load_unisplat: {checkpoint!r} has no hyper_parameters['model_config'] and state_dict "
+            "(not a PretrainTask checkpoint?)"
         )
-    model = UniSplat(**{**config, "pretrained_encoder": None})
+    if not is_tree(config):
+        try:
+            config = migrate_first_build(dict(config))
+        except ValueError as err:
+            raise ValueError(
+                f"load_unisplat: {checkpoint!r} holds a first-build model_config that "
+                f"unisplat.models.unisplat.migrate_first_build cannot map: {err}"
+            ) from err
+    model = UniSplat.from_config(config)
     state = {k.removeprefix("model."): t for k, t in ckpt["state_dict"].items() if k.startswith("model.")}
-    model.load_state_dict(state)
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise ValueError(
+            f"load_unisplat: the weights in {checkpoint!r} do not fit the model its config describes "
+            f"(missing {missing[:5]}, unexpected {unexpected[:5]})"
+        )
     return model
 
 
-__all__ = ["VIEW_CHANNELS", "UniSplat", "decode_cameras", "load_unisplat"]
+__all__ = ["PART_NAMES", "VIEW_CHANNELS", "UniSplat", "decode_cameras", "load_unisplat", "migrate_first_build"]

@@ -18,7 +18,7 @@ import torch.nn.functional as F
 from jaxtyping import Float
 from torch import Tensor
 
-from unisplat.models.text import TextEncoder, build_text_encoder
+from unisplat.text import TextEncoder, build_text_encoder
 from unisplat.models.unisplat import UniSplat, load_unisplat
 from unisplat.reconstruction.images import ImageSource, InputImages, InputView, load_images
 from unisplat.reconstruction.result import GAUSSIAN_SETS, Reconstruction

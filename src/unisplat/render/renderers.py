@@ -6,6 +6,7 @@ from collections.abc import Mapping, Sequence
 
 from torch import Tensor
 
+from unisplat.composition import records_init
 from unisplat.registry import RENDERERS
 from unisplat.render.gsplat_backend import gsplat_status
 from unisplat.render.render import render
@@ -13,6 +14,7 @@ from unisplat.render.settings import RasterSettings
 from unisplat.types import Cameras, Gaussians, RenderOutput
 
 
+@records_init
 class SplatRenderer:
     """Renders Gaussians at cameras with fixed rasterizer settings (the backend is one of them).
 

@@ -21,10 +21,12 @@ from torch import Tensor
 
 from unisplat.geometry.camera import transform_points
 from unisplat.metrics import OVSS_CLASSES, ovss_predict, psnr
-from unisplat.models.text import build_text_encoder
+from unisplat.text import build_text_encoder
 from unisplat.models.unisplat import UniSplat, load_unisplat
+from unisplat.tasks.agreement import check_model_data
 from unisplat.tasks.eval_pose import POSE_SOURCES, PnPIntrinsics, PnPSettings, pnp_available, pose_sources
-from unisplat.tasks.eval_results import build_results, write_run_results
+from unisplat.metrics import write_results
+from unisplat.tasks.eval_results import build_results, results_markdown
 from unisplat.tasks.eval_scores import ProtocolScores, overlap_tag, shared_lpips
 from unisplat.tasks.eval_views import ScaleMode, align_target_poses, target_cameras, target_scale
 from unisplat.types import Batch, Cameras, ModelOutput
@@ -121,8 +123,6 @@ class EvalProtocolTask(L.LightningModule):
         self.scores: ProtocolScores | None = None
         self.results_path: Path | None = None
         self.results: dict[str, Any] | None = None
-        self.keep_last_output = False  # raised by the recording callback on the batches it logs
-        self.last_eval: EvalStep | None = None
 
     # ---- set-up -------------------------------------------------------------------------------------------
     def setup(self, stage: str) -> None:
@@ -132,6 +132,9 @@ class EvalProtocolTask(L.LightningModule):
                 self.hparams.checkpoint, "cpu", trust=self.hparams.trust_checkpoint,
                 trust_hint="rerun with --model.init_args.trust_checkpoint=true",
             ).eval().requires_grad_(False)  # fmt: skip
+        datamodule = getattr(self._trainer, "datamodule", None) if self._trainer is not None else None
+        if datamodule is not None:
+            check_model_data(self.model, datamodule, "test", needs_teacher_sem=False)
         self.register_buffer("text_embeddings", self._prompt_embeddings(), persistent=False)
         if self.scores is None:
             self.scores = ProtocolScores(self.classes, self.hparams.depth_align, shared_lpips(self.hparams.use_lpips))
@@ -150,7 +153,8 @@ class EvalProtocolTask(L.LightningModule):
         if embeddings.shape[-1] != width:
             raise ValueError(
                 f"EvalProtocolTask: text encoder {self.hparams.text_encoder!r} gives {embeddings.shape[-1]}-d prompts "
-                f"but the model expands semantics to {width} dims (its teacher's); use the teacher's text encoder"
+                f"but the model of {self.hparams.checkpoint!r} expands semantics to {width} dims (its teacher_sem_dim); "
+                "use the teacher's text encoder"
             )
         self._check_data(encoder)
         return embeddings
@@ -204,7 +208,9 @@ class EvalProtocolTask(L.LightningModule):
             torch.cuda.synchronize(images.device)
         return output, time.perf_counter() - start
 
-    def test_step(self, batch: Batch, batch_idx: int) -> None:
+    def test_step(self, batch: Batch, batch_idx: int) -> EvalStep:
+        """Score one batch; returns what it produced (the recording callback reads it from its hook's
+        ``outputs``)."""
         ctx, tgt = batch.context(), batch.target()
         b = ctx.images.shape[0]
         valid = batch.valid.to(self.device) if batch.valid is not None else ctx.images.new_ones(b, dtype=torch.bool)
@@ -219,13 +225,12 @@ class EvalProtocolTask(L.LightningModule):
         targets = self._score_target(tgt, output, context_cams, batch, scale, valid, tags) if tgt.num_views else None
         errors = self._score_pose(ctx, output, valid, tags)
         self._add_records(batch, valid, tags, scale, seconds / b, targets, errors)
-        if self.keep_last_output:
-            rgb, depth, labels, cams = targets if targets is not None else (None, None, None, None)
-            self.last_eval = EvalStep(
-                batch=batch, output=output, context_cameras=context_cams, target_cameras=cams,
-                gt_cameras=target_cameras(context_cams, batch.cameras, 0, scale), target_rgb=rgb, target_depth=depth,
-                source_labels=source_labels, target_labels=labels, scale=scale, tags=tags,
-            )  # fmt: skip
+        rgb, depth, labels, cams = targets if targets is not None else (None, None, None, None)
+        return EvalStep(
+            batch=batch, output=output, context_cameras=context_cams, target_cameras=cams,
+            gt_cameras=target_cameras(context_cams, batch.cameras, 0, scale), target_rgb=rgb, target_depth=depth,
+            source_labels=source_labels, target_labels=labels, scale=scale, tags=tags,
+        )  # fmt: skip
 
     def _predict_labels(self, semantics: Tensor, out_hw: tuple[int, int]) -> Tensor:
         """Class ids 1..K from expanded semantic features [b v c h/2 w/2] (cosine with the prompts)."""
@@ -335,7 +340,8 @@ class EvalProtocolTask(L.LightningModule):
         results = build_results(
             scores, self.protocol(), self.hparams.checkpoint, self.data_info(), self.model.config, scenes
         )
-        json_path, md_path, markdown = write_run_results(self.results_path, results)
+        markdown = results_markdown(results)
+        json_path, md_path = write_results(self.results_path, results, markdown)
         self.results = results
         if self.hparams.print_results:
             print(f"\n{markdown}\nresults: {json_path}\n         {md_path}", flush=True)

@@ -8,8 +8,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from unisplat.metrics import nvs_overlap_table, pose_auc_table, semantic_reconstruction_table, write_results
-from unisplat.metrics.pose import OVERLAP_TAGS
+from unisplat.metrics import nvs_overlap_table, pose_auc_table, semantic_reconstruction_table
+from unisplat.overlap import OVERLAP_TAGS
 
 SCHEMA = "unisplat-eval-results-v1"
 METHOD = "UniSplat"
@@ -138,11 +138,4 @@ def results_markdown(results: Mapping[str, Any]) -> str:
     return f"# UniSplat evaluation\n\n{table1}\n{table_a1}\n{table3}\n**Protocol**\n\n{notes}\n"
 
 
-def write_run_results(out_dir: str | Path, results: Mapping[str, Any]) -> tuple[Path, Path, str]:
-    """Write both files atomically; returns their paths and the Markdown."""
-    markdown = results_markdown(results)
-    json_path, md_path = write_results(out_dir, results, markdown)
-    return json_path, md_path, markdown
-
-
-__all__ = ["build_results", "git_revision", "protocol_notes", "results_markdown", "write_run_results"]
+__all__ = ["build_results", "git_revision", "protocol_notes", "results_markdown"]

@@ -28,30 +28,10 @@ from unisplat.metrics import (
     lpips_available,
     relative_pose_errors,
 )
-from unisplat.metrics.pose import OVERLAP_TAGS
+from unisplat.overlap import OVERLAP_TAGS, overlap_tag
 from unisplat.tasks.eval_pose import POSE_SOURCES
 
 NVS_GROUPS = ("average", *OVERLAP_TAGS)
-# (lower, upper] bounds of the overlap tags (DESIGN §4.1; "small" includes its lower bound)
-TAG_BOUNDS = {"small": (0.05, 0.3), "medium": (0.3, 0.55), "large": (0.55, 0.8)}
-
-
-def overlap_tag(overlap: Any) -> str | None:
-    """The overlap tag of an ``evaluation_index.json`` entry's overlap: a tag as is, a fraction by
-    :data:`TAG_BOUNDS` (None outside them), None for None."""
-    if overlap is None:
-        return None
-    if isinstance(overlap, str):
-        if overlap not in OVERLAP_TAGS:
-            raise ValueError(f"overlap_tag: unknown overlap tag {overlap!r}; known: {OVERLAP_TAGS}")
-        return overlap
-    value = float(overlap)
-    for tag, (lo, hi) in TAG_BOUNDS.items():
-        if lo < value <= hi or (tag == "small" and value == lo):
-            return tag
-    return None
-
-
 def _key(source: str) -> str:
     """The ModuleDict key of a pose source ("PnP G_geo" -> "PnP_G_geo": state-dict-friendly names)."""
     return source.replace(" ", "_")
@@ -238,4 +218,4 @@ class ProtocolScores(nn.Module):
         self.records = []
 
 
-__all__ = ["NVS_GROUPS", "ProtocolScores", "TAG_BOUNDS", "overlap_tag", "shared_lpips"]
+__all__ = ["NVS_GROUPS", "ProtocolScores", "overlap_tag", "shared_lpips"]

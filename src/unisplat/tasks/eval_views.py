@@ -20,17 +20,12 @@ import torch.nn.functional as F
 from jaxtyping import Bool, Float
 from torch import Tensor, nn
 
-from unisplat.geometry.camera import closed_form_inverse_se3
+from unisplat.geometry.camera import camera_centres, compose_target_viewmats
+from unisplat.geometry.rotation import so3_exp
 from unisplat.types import Cameras
 
 ScaleMode = Literal["baseline", "depth"]
 SCALE_MODES = ("baseline", "depth")
-
-
-def camera_centres(viewmats: Float[Tensor, "... 4 4"]) -> Float[Tensor, "... 3"]:
-    """World positions of the camera centres of world-to-camera poses: −Rᵀt."""
-    R, t = viewmats[..., :3, :3], viewmats[..., :3, 3:]
-    return -(R.transpose(-1, -2) @ t)[..., 0]
 
 
 def context_baseline(viewmats: Float[Tensor, "b v 4 4"]) -> Float[Tensor, "b"]:
@@ -70,24 +65,6 @@ def depth_scale(
     return torch.where(mask.any(dim=1), scale, torch.ones_like(scale)).to(pred_depth.dtype)
 
 
-def compose_target_viewmats(
-    gt_viewmats: Float[Tensor, "b t 4 4"],
-    gt_ref: Float[Tensor, "b 4 4"],
-    pred_ref: Float[Tensor, "b 4 4"],
-    scale: Float[Tensor, "b"],
-) -> Float[Tensor, "b t 4 4"]:
-    """w2c_t = T₀→t(scaled) · pred_ref, T₀→t = gt_w2c_t · gt_ref⁻¹ with its translation times ``scale``."""
-    if gt_viewmats.ndim != 4 or gt_ref.shape != (gt_viewmats.shape[0], 4, 4) or pred_ref.shape != gt_ref.shape:
-        raise ValueError(
-            f"compose_target_viewmats: need gt_viewmats [b, t, 4, 4], gt_ref and pred_ref [b, 4, 4], got "
-            f"{tuple(gt_viewmats.shape)}, {tuple(gt_ref.shape)}, {tuple(pred_ref.shape)}"
-        )
-    relative = gt_viewmats @ closed_form_inverse_se3(gt_ref)[:, None]  # [b, t, 4, 4]: T₀→t
-    relative = torch.cat([relative[..., :3, :3], relative[..., :3, 3:] * scale.view(-1, 1, 1, 1).to(relative)], -1)
-    relative = torch.cat([relative, gt_viewmats.new_tensor([0.0, 0.0, 0.0, 1.0]).expand(*relative.shape[:2], 1, 4)], -2)
-    return relative @ pred_ref[:, None].to(relative)
-
-
 def target_scale(
     mode: ScaleMode,
     pred_context: Cameras,
@@ -118,16 +95,6 @@ def target_cameras(pred_context: Cameras, gt_cameras: Cameras, n_context: int, s
     pred_ref = pred_context.viewmats[:, 0].double()
     viewmats = compose_target_viewmats(gt[:, n_context:], gt[:, 0], pred_ref, scale.double())
     return Cameras(viewmats.to(pred_context.viewmats.dtype), gt_cameras.Ks[:, n_context:], gt_cameras.hw)
-
-
-def so3_exp(omega: Float[Tensor, "... 3"]) -> Float[Tensor, "... 3 3"]:
-    """Rotation matrices exp([ω]×) (matrix exponential: exact, smooth gradients at ω = 0)."""
-    zero = torch.zeros_like(omega[..., 0])
-    skew = torch.stack(
-        [zero, -omega[..., 2], omega[..., 1], omega[..., 2], zero, -omega[..., 0], -omega[..., 1], omega[..., 0], zero],
-        dim=-1,
-    ).reshape(*omega.shape, 3)
-    return torch.linalg.matrix_exp(skew)
 
 
 def align_target_poses(

@@ -16,14 +16,10 @@ from jaxtyping import Float
 from torch import Tensor
 
 from unisplat.losses import UniSplatObjective
+from unisplat.metrics.nvs import psnr
 from unisplat.models.unisplat import UniSplat
+from unisplat.tasks.agreement import check_model_data
 from unisplat.types import Batch, ModelOutput
-
-
-def psnr_per_image(pred: Float[Tensor, "b v 3 h w"], target: Float[Tensor, "b v 3 h w"]) -> Float[Tensor, ""]:
-    """Mean over images of PSNR on [0, 1] (renders clamped to [0, 1])."""
-    mse = (pred.detach().float().clamp(0, 1) - target.float()).square().mean(dim=(-3, -2, -1))
-    return (-10.0 * torch.log10(mse.clamp_min(1e-10))).mean()
 
 
 def warmup_cosine(step: int, warmup_steps: int, total_steps: int, min_lr_ratio: float) -> float:
@@ -82,40 +78,40 @@ class PretrainTask(L.LightningModule):
             raise ValueError(f"PretrainTask: warmup_fraction must be in [0, 1), got {warmup_fraction}")
         self.model = model
         self.objective = objective
-        # Callbacks that look at one step's output (RerunTrainingView) set keep_last_output on the steps
-        # they log; the task then keeps that step's detached output and context batch, and nothing else.
-        self.keep_last_output = False
-        self.last_output: ModelOutput | None = None
-        self.last_batch: Batch | None = None
 
     def setup(self, stage: str) -> None:
-        """Fail before the first step when a resource the objective needs is missing (LPIPS weights)."""
+        """Fail before the first step when a resource the objective needs is missing (LPIPS weights) or the
+        model and the data disagree (image size, teacher feature width)."""
         self.objective.check_ready()
+        datamodule = getattr(self._trainer, "datamodule", None) if self._trainer is not None else None
+        if datamodule is not None and stage in ("fit", "validate"):
+            check_model_data(self.model, datamodule, "train" if stage == "fit" else "val",
+                             needs_teacher_sem=self.objective.active["sem"])  # fmt: skip
 
     def forward(self, batch: Batch, mask_seed: int | None = None) -> ModelOutput:
         """The model's output on the batch's images (the task never passes cameras or labels to the model)."""
         return self.model(batch.images, mask_seed=mask_seed)
 
-    def _step(self, batch: Batch, stage: str) -> Tensor:
+    def _step(self, batch: Batch, stage: str) -> dict[str, Any]:
         context = batch.context()
         seed = self.hparams.fixed_mask_seed if stage == "train" else None
         output = self(context, mask_seed=seed)
         loss, logs = self.objective(output, context)
-        if stage == "train" and self.keep_last_output:
-            self.last_output, self.last_batch = output.detach(), context.detach()
         metrics = {f"{stage}/{k}": v.detach() for k, v in logs.items()}
         metrics.setdefault(f"{stage}/loss/total", loss.detach())
-        metrics[f"{stage}/psnr"] = psnr_per_image(output.render_rgb, context.images)
+        metrics[f"{stage}/psnr"] = psnr(output.render_rgb.detach().float().clamp(0, 1), context.images.float()).mean()
         train = stage == "train"
         opts = dict(batch_size=context.images.shape[0], on_step=train, on_epoch=not train, sync_dist=not train)
         for name, value in metrics.items():
             self.log(name, value, prog_bar=name in (f"{stage}/loss/total", f"{stage}/psnr"), **opts)
-        return loss
+        return {"loss": loss, "output": output.detach(), "batch": context}
 
-    def training_step(self, batch: Batch, batch_idx: int) -> Tensor:
+    def training_step(self, batch: Batch, batch_idx: int) -> dict[str, Any]:
+        """``{"loss", "output", "batch"}``: callbacks read the step's (detached) output and context batch from
+        their hooks' ``outputs`` argument (e.g. :class:`~unisplat.callbacks.RerunTrainingView`)."""
         return self._step(batch, "train")
 
-    def validation_step(self, batch: Batch, batch_idx: int) -> Tensor:
+    def validation_step(self, batch: Batch, batch_idx: int) -> dict[str, Any]:
         return self._step(batch, "val")
 
     def parameter_groups(self) -> list[dict[str, Any]]:
@@ -146,4 +142,4 @@ class PretrainTask(L.LightningModule):
         return {"optimizer": opt, "lr_scheduler": {"scheduler": schedule, "interval": "step"}}
 
 
-__all__ = ["PretrainTask", "psnr_per_image", "warmup_cosine"]
+__all__ = ["PretrainTask", "warmup_cosine"]

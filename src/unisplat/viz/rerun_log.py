@@ -19,6 +19,7 @@ from jaxtyping import Bool, Float
 from torch import Tensor
 
 from unisplat.geometry.camera import closed_form_inverse_se3, unproject
+from unisplat.classes import CLASSES
 from unisplat.viz.pca import pca_colors
 
 # Fixed colours of the built-in (LSM-order) classes; label 0 = ignore is drawn black.
@@ -32,7 +33,7 @@ CLASS_COLORS: dict[str, tuple[int, int, int]] = {
     "bed": (250, 160, 60),
     "other": (140, 110, 200),
 }
-LSM_CLASSES: tuple[str, ...] = tuple(CLASS_COLORS)
+LSM_CLASSES: tuple[str, ...] = CLASSES
 IGNORE_COLOR = (0, 0, 0)
 MASK_COLOR = (20, 20, 20, 200)  # masked patches: dark, mostly opaque over the image
 

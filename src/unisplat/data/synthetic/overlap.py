@@ -13,7 +13,6 @@ from torch import Tensor
 
 from unisplat.geometry.camera import project, unproject
 
-TAGS = (("small", 0.05, 0.3), ("medium", 0.3, 0.55), ("large", 0.55, 0.8))
 DEPTH_TOLERANCE = 0.05
 
 
@@ -47,14 +46,6 @@ def context_overlap(
         n_valid = (depth[i] > 0).sum().clamp_min(1)
         fractions.append(float(seen.sum()) / float(n_valid))
     return sum(fractions) / len(fractions)
-
-
-def overlap_tag(overlap: float) -> str | None:
-    """"small" (0.05–0.3], "medium" (0.3–0.55], "large" (0.55–0.8]; None outside [0.05, 0.8]."""
-    for name, lo, hi in TAGS:
-        if lo <= overlap <= hi and (name == "small" or overlap > lo):
-            return name
-    return None
 
 
 def context_views(views: int, n_context: int = 2) -> tuple[list[int], list[int]]:

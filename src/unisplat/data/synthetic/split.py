@@ -16,7 +16,8 @@ from pathlib import Path
 import torch
 
 from unisplat.data.synthetic.generate import GENERATOR_VERSION, resolve_text_encoder, generate_scene, single_thread
-from unisplat.data.synthetic.overlap import context_overlap, context_views, overlap_tag
+from unisplat.data.synthetic.overlap import context_overlap, context_views
+from unisplat.overlap import overlap_tag
 from unisplat.data.synthetic.scene import CLASSES
 
 log = logging.getLogger(__name__)

@@ -30,7 +30,7 @@ _CLASS_TABLES: dict[tuple[str, str, tuple[str, ...]], Tensor] = {}
 
 def resolve_text_encoder(text_encoder):
     """A text encoder object from a ``TEXT_ENCODERS`` name, or the object itself after a duck-type check."""
-    from unisplat.models.text import TextEncoder, build_text_encoder
+    from unisplat.text import TextEncoder, build_text_encoder
 
     if isinstance(text_encoder, str):
         return build_text_encoder(text_encoder)

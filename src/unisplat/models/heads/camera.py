@@ -16,6 +16,7 @@ from jaxtyping import Float
 from torch import Tensor, nn
 
 from unisplat.models.attention import Block, init_weights
+from unisplat.composition import records_init
 from unisplat.registry import HEADS
 
 POSE_DIM = 9
@@ -27,14 +28,23 @@ def initial_pose_encoding(fov_deg: float = 60.0) -> Float[Tensor, "9"]:
     return torch.tensor([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, fov, fov])
 
 
+def trunk_heads(dim: int) -> int:
+    """Attention heads for a trunk of width ``dim``: 64-wide heads where possible, else the largest divisor ≤ 8."""
+    if dim % 64 == 0:
+        return dim // 64
+    return next(h for h in range(8, 0, -1) if dim % h == 0)
+
+
 @HEADS.register("camera")
+@records_init
 class CameraHead(nn.Module):
     """Iterative camera head on per-view camera tokens.
 
     Args:
         dim: camera-token width.
         trunk_depth: attention blocks (over the views' camera tokens) per iteration.
-        num_heads: attention heads of the trunk.
+        num_heads: attention heads of the trunk; None = 64-wide heads where ``dim`` allows, else the largest
+            divisor of ``dim`` up to 8.
         iterations: refinement iterations n (every one is returned; the last is the estimate).
         init_fov_deg: field of view of the starting estimate, degrees.
         delta_init_std: std of the Δ layer's initial weights (small: the first estimate stays near the start).
@@ -44,7 +54,7 @@ class CameraHead(nn.Module):
         self,
         dim: int,
         trunk_depth: int = 4,
-        num_heads: int = 8,
+        num_heads: int | None = None,
         iterations: int = 4,
         init_fov_deg: float = 60.0,
         delta_init_std: float = 1e-3,
@@ -53,6 +63,7 @@ class CameraHead(nn.Module):
         if iterations < 1:
             raise ValueError(f"CameraHead: iterations must be >= 1, got {iterations}")
         self.iterations = iterations
+        num_heads = trunk_heads(dim) if num_heads is None else num_heads
         self.register_buffer("start", initial_pose_encoding(init_fov_deg), persistent=False)
         self.token_norm = nn.LayerNorm(dim, eps=1e-6)
         self.embed_pose = nn.Linear(POSE_DIM, dim)

@@ -18,7 +18,7 @@ import torch
 from jaxtyping import Float
 from torch import Tensor, nn
 
-from unisplat.geometry.camera import closed_form_inverse_se3, transform_points
+from unisplat.geometry.camera import unproject_pixels
 from unisplat.models.heads.gaussian_params import (
     LatentMLP,
     ParamOutput,
@@ -29,6 +29,7 @@ from unisplat.models.heads.gaussian_params import (
     offset_in_parent_frame,
     unit_quats,
 )
+from unisplat.composition import records_init
 from unisplat.registry import HEADS
 from unisplat.types import Gaussians
 
@@ -49,6 +50,7 @@ def _check_parent(name: str, parent: Gaussians, n: int) -> None:
 
 
 @HEADS.register("gaussian_coarse")
+@records_init
 class CoarseGaussianHead(nn.Module):
     """G_geo from Gaussian tokens tied to a pixel grid, unprojected with C_coarse (DESIGN §5.2–5.3).
 
@@ -116,9 +118,7 @@ class CoarseGaussianHead(nn.Module):
         depth = self.init_depth * torch.exp(bounded_log(p["log_depth"], self.max_log_depth))  # [b, v, n_g, 1]
         Ks, viewmats = Ks.float(), viewmats.float()
         fx, fy = Ks[:, :, None, 0, 0:1], Ks[:, :, None, 1, 1:2]  # [b, v, 1, 1]
-        cx, cy = Ks[:, :, None, 0, 2:3], Ks[:, :, None, 1, 2:3]
-        cam = torch.cat([(px[..., :1] - cx) / fx * depth, (px[..., 1:] - cy) / fy * depth, depth], dim=-1)
-        means = transform_points(closed_form_inverse_se3(viewmats), cam)  # [b, v, n_g, 3]
+        means = unproject_pixels(px, depth[..., 0], Ks, viewmats)  # [b, v, n_g, 3], world frame
         footprint = depth * 0.5 * (cell[0] / fx + cell[1] / fy)  # one cell at this depth, world units
         scales = footprint * bounded_ratio(p["scale"], self.init_scale_ratio, self.max_scale_ratio)
         n = v * n_g
@@ -136,6 +136,7 @@ class CoarseGaussianHead(nn.Module):
 
 
 @HEADS.register("gaussian_anchor")
+@records_init
 class AnchorGaussianHead(nn.Module):
     """G_anchor(μ', ε, γ) on the decoder's Gaussian tokens, refining each G_geo parent (eq. 7).
 
@@ -190,6 +191,7 @@ class AnchorGaussianHead(nn.Module):
 
 
 @HEADS.register("gaussian_child")
+@records_init
 class ChildGaussianHead(nn.Module):
     """K children per parent Gaussian (eq. 8): the semantic head (K_s) and the appearance head (K_a).
 
@@ -198,8 +200,8 @@ class ChildGaussianHead(nn.Module):
 
     Args:
         dim: latent width c (the parent head's latent).
-        children: K, children per parent.
-        sem_dim: size of the semantic feature γ.
+        sem_dim: size of the semantic feature γ (the parent's; a composed model supplies its anchor head's).
+        children: K, children per parent (K_s for G_sem, K_a for G_app).
         init_scale_ratio: child scale at init as a fraction of its parent's scale.
         max_scale_ratio: child scales stay below this multiple of the parent's.
         init_opacity: opacity at init.
@@ -210,8 +212,8 @@ class ChildGaussianHead(nn.Module):
     def __init__(
         self,
         dim: int,
-        children: int,
         sem_dim: int = 64,
+        children: int = 10,
         init_scale_ratio: float = 0.7,
         max_scale_ratio: float = 1.5,
         init_opacity: float = 0.4,

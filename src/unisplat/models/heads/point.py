@@ -20,6 +20,7 @@ from jaxtyping import Float
 from torch import Tensor, nn
 
 from unisplat.geometry.camera import intrinsics_from_fov, unproject
+from unisplat.composition import records_init
 from unisplat.registry import HEADS
 
 RESAMPLE_FACTORS = (4.0, 2.0, 1.0, 0.5)
@@ -65,28 +66,37 @@ def inverse_log(x: Tensor) -> Tensor:
 
 
 @HEADS.register("dpt_point")
+@records_init
 class DPTPointHead(nn.Module):
-    """Dense point-map head over ``len(layer_channels)`` decoder layers.
+    """Dense point-map head over ``num_layers`` decoder layers.
 
     Args:
         dim: decoder token width.
+        num_layers: decoder layers consumed (shallow first; a composed model supplies its decoder's count).
+        prior_depth: depth of the prior point map (None or 0: no prior, points = inv_log(x) as in VGGT; a
+            composed model supplies its ``init_depth``).
         features: width of the fusion path.
-        layer_channels: channels of each reassembled layer (one entry per consumed layer, shallow first).
+        layer_channels: channels of each reassembled layer (``num_layers`` entries); None = ``features`` ×
+            (1, 2, 4, 4), cut to ``num_layers``.
         max_log_magnitude: |pre-activation| of the point coordinates is clamped here (keeps exp finite).
-        prior_depth: depth of the prior point map (None or 0: no prior, points = inv_log(x) as in VGGT).
         prior_fov_deg: field of view of the prior's camera, degrees.
     """
 
     def __init__(
         self,
         dim: int,
-        features: int = 256,
-        layer_channels: Sequence[int] = (256, 512, 1024, 1024),
-        max_log_magnitude: float = 10.0,
+        num_layers: int = 4,
         prior_depth: float | None = None,
+        features: int = 256,
+        layer_channels: Sequence[int] | None = None,
+        max_log_magnitude: float = 10.0,
         prior_fov_deg: float = 60.0,
     ) -> None:
         super().__init__()
+        if layer_channels is None:
+            layer_channels = [features * m for m in (1, 2, 4, 4)][:num_layers]
+        if len(layer_channels) != num_layers:
+            raise ValueError(f"DPTPointHead: layer_channels {list(layer_channels)} must have num_layers = {num_layers} entries")
         self.prior_depth, self.prior_fov_deg = prior_depth, float(prior_fov_deg)
         if len(layer_channels) > len(RESAMPLE_FACTORS) or not layer_channels:
             raise ValueError(f"DPTPointHead: 1 to {len(RESAMPLE_FACTORS)} layers supported, got {len(layer_channels)}")

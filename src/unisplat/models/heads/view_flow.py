@@ -1,6 +1,6 @@
 """Cross-view flow tokens for the camera heads: where each patch of a view is found in the reference view.
 
-An optional aid for short training runs (``UniSplat(camera_flow=True)``; off in the paper configuration).
+An optional aid for short training runs (``UniSplat(view_flow=...)``; off in the paper configuration).
 A camera head that regresses the relative pose from camera tokens alone has to discover cross-view
 matching first; on the tiny CPU budget it never gets there and predicts the mean (identity) rotation. The
 flow descriptor hands it the matching directly: every view is cut into overlapping patches (side = an
@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from jaxtyping import Float
 from torch import Tensor, nn
 
+from unisplat.composition import records_init
 from unisplat.registry import HEADS
 
 
@@ -69,6 +70,7 @@ def view_flow(
 
 
 @HEADS.register("view_flow")
+@records_init
 class ViewFlowTokens(nn.Module):
     """One token per view from the cross-view flow descriptor (see the module docstring).
 

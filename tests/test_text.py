@@ -10,7 +10,7 @@ import sys
 import pytest
 import torch
 
-from unisplat.models.text import BuiltinTextEncoder, MiniLMTextEncoder, build_text_encoder, normalise_text
+from unisplat.text import BuiltinTextEncoder, MiniLMTextEncoder, build_text_encoder, normalise_text
 from unisplat.registry import TEXT_ENCODERS
 
 WORDS = ["wall", "floor", "ceiling", "chair", "table", "sofa", "bed", "other", "couch", "the chair left of the bed"]
