@@ -141,6 +141,19 @@ def _text_case(name):
     return run
 
 
+def _teacher_case(name):
+    def run(registry):
+        if name == "vggt":
+            pytest.skip("teacher 'vggt' needs the optional vggt package and local VGGT weights (--weights PATH)")
+        teacher = registry.build(name)
+        cams = _cameras()
+        truth = {"cams": cams.viewmats[0].numpy(), "K": cams.Ks[0].numpy(), "depth": torch.full((V, *HW), 2.0).numpy(),
+                 "label": torch.randint(1, 9, (V, *HW)).numpy()}  # fmt: skip
+        return None, lambda: [torch.as_tensor(a.astype("float32")) for a in teacher(None, truth).values()]
+
+    return run
+
+
 def cases():
     heads = _head_cases()
     out = []
@@ -153,6 +166,8 @@ def cases():
                 case = _renderer_case(name)
             elif registry.name == "text_encoders":
                 case = _text_case(name)
+            elif registry.name == "teachers":
+                case = _teacher_case(name)
             else:
                 case = heads.get(key)
             marks = [pytest.mark.slow] if key == ("encoders", "vit_large") else []

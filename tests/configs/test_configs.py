@@ -89,3 +89,15 @@ def test_paper_config_is_the_paper_model():
     assert (model.enc_mask_ratio, model.dec_mask_ratio) == (0.5, 0.5)
     assert cli.model.hparams.lr == 1e-4 and cli.model.objective.weights["lpips"] == 0.05
     assert cli.datamodule.n_context == 2 and cli.datamodule.n_context_max == 8
+
+
+def test_yaml_picks_the_renderer_and_its_settings(tmp_path):
+    override = tmp_path / "renderer.yaml"
+    override.write_text(yaml.safe_dump({"model": {"init_args": {"model": {"init_args": {"renderer": {
+        "class_path": "unisplat.render.SplatRenderer",
+        "init_args": {"settings": {"eps2d": 0.1, "rasterize_mode": "antialiased"}}}}}}}}))
+    cli = _instantiate([TINY, override], [f"--trainer.default_root_dir={tmp_path}"])
+    settings = cli.model.model.renderer.settings
+    assert (settings.eps2d, settings.rasterize_mode, settings.backend) == (0.1, "antialiased", "torch")
+    tree = cli.model.model.config["init_args"]["renderer"]["init_args"]["settings"]["init_args"]
+    assert tree["eps2d"] == 0.1  # the checkpoint's tree rebuilds the same renderer
