@@ -22,7 +22,7 @@ def trained(tmp_path_factory):
 
     config = yaml.safe_load(TINY.read_text())["model"]["init_args"]["model"]["init_args"]
     config.update(yaml.safe_load(SMALL.read_text())["model"]["init_args"]["model"]["init_args"])
-    model = UniSplat(**config)
+    model = UniSplat.from_config({"class_path": "unisplat.models.UniSplat", "init_args": config})
     path = tmp_path_factory.mktemp("trained") / "last.ckpt"
     state = {f"model.{k}": t for k, t in model.state_dict().items()}
     torch.save({"epoch": 0, "global_step": 2, "state_dict": state, "hyper_parameters": {"model_config": model.config}}, path)

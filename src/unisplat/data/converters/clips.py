@@ -24,7 +24,8 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from unisplat.data.synthetic.overlap import context_overlap, context_views, overlap_tag
+from unisplat.data.synthetic.overlap import context_overlap, context_views
+from unisplat.overlap import overlap_tag
 
 from .frames import ViewData
 
