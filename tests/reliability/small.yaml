@@ -13,17 +13,29 @@ model:
     model:
       init_args:
         image_size: [32, 32]
-        gaussian_grid: [4, 4]
-        encoder_width: 32
-        encoder_depth: 2
-        encoder_heads: 2
-        decoder_width: 32
-        decoder_depth: 1
-        decoder_heads: 2
-        camera_iterations: 1
-        sem_children: 2
-        app_children: 2
-        point_features: 8
+        encoder:
+          init_args:
+            gaussian_grid: [4, 4]
+            embed_dim: 32
+            depth: 2
+            num_heads: 2
+        decoder:
+          init_args:
+            embed_dim: 32
+            depth: 1
+            num_heads: 2
+        camera_coarse:
+          init_args:
+            iterations: 1
+        gaussian_sem:
+          init_args:
+            children: 2
+        gaussian_app:
+          init_args:
+            children: 2
+        point_head:
+          init_args:
+            features: 8
     warmup_steps: 2
     total_steps: 20
 data:

@@ -16,13 +16,11 @@ from reliability.test_safeload import CreatesAFile
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """A checkpoint in PretrainTask's layout (hyper_parameters.model_config + model.* weights) of the small model."""
-    import yaml
-
+    from unisplat.grid import merged_config
     from unisplat.models.unisplat import UniSplat
 
-    config = yaml.safe_load(TINY.read_text())["model"]["init_args"]["model"]["init_args"]
-    config.update(yaml.safe_load(SMALL.read_text())["model"]["init_args"]["model"]["init_args"])
-    model = UniSplat.from_config({"class_path": "unisplat.models.UniSplat", "init_args": config})
+    config = merged_config([TINY, SMALL])["model"]["init_args"]["model"]  # the nested YAML merge LightningCLI does
+    model = UniSplat.from_config(config)
     path = tmp_path_factory.mktemp("trained") / "last.ckpt"
     state = {f"model.{k}": t for k, t in model.state_dict().items()}
     torch.save({"epoch": 0, "global_step": 2, "state_dict": state, "hyper_parameters": {"model_config": model.config}}, path)
@@ -73,4 +71,4 @@ def test_load_unisplat_trusts_only_when_told(trained, tmp_path):
         load_unisplat(str(path))
     assert not marker.exists()
     model = load_unisplat(str(path), trust=True)
-    assert marker.exists() and model.config["image_size"] == [32, 32]
+    assert marker.exists() and model.config["init_args"]["image_size"] == [32, 32]
