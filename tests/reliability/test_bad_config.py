@@ -26,7 +26,7 @@ def _fails_before_training(tmp_path: Path, data: Path, *overrides: str, match: s
     [
         ("--model.init_args.model.init_args.enc_mask_ratio=1.0", r"UniSplat.enc_mask_ratio must be in \[0, 1\), got 1.0"),
         ("--model.init_args.model.init_args.dec_mask_ratio=-0.1", r"UniSplat.dec_mask_ratio must be in \[0, 1\), got -0.1"),
-        ("--model.init_args.model.init_args.gaussian_grid=[3, 3]", r"UniSplat.gaussian_grid \[3, 3\] must divide the patch grid \[4, 4\]"),
+        ("--model.init_args.model.init_args.encoder.init_args.gaussian_grid=[3, 3]", r"UniSplat.gaussian_grid \[3, 3\] must divide the patch grid \[4, 4\]"),
     ],
 )
 def test_model_settings_that_cannot_work_fail_before_training(tmp_path, small_data, override, match):
@@ -36,7 +36,7 @@ def test_model_settings_that_cannot_work_fail_before_training(tmp_path, small_da
 def test_a_model_image_size_unlike_the_datamodule_s_fails(tmp_path, small_data):
     _fails_before_training(
         tmp_path, small_data, "--model.init_args.model.init_args.image_size=[64, 64]",
-        "--model.init_args.model.init_args.gaussian_grid=[8, 8]",
+        "--model.init_args.model.init_args.encoder.init_args.gaussian_grid=[8, 8]",
         match=r"UniSplat.image_size \[64, 64\] differs from the DataModule's image_size \[32, 32\]",
     )  # fmt: skip
 
@@ -44,22 +44,22 @@ def test_a_model_image_size_unlike_the_datamodule_s_fails(tmp_path, small_data):
 def test_a_model_image_size_unlike_the_shards_native_size_fails_when_the_datamodule_s_is_null(tmp_path, small_data):
     _fails_before_training(
         tmp_path, small_data, "--data.init_args.image_size=null", "--model.init_args.model.init_args.image_size=[64, 64]",
-        "--model.init_args.model.init_args.gaussian_grid=[8, 8]",
+        "--model.init_args.model.init_args.encoder.init_args.gaussian_grid=[8, 8]",
         match=r"UniSplat.image_size \[64, 64\] differs from the shards' native size \[32, 32\] \(.*train/index.json",
     )  # fmt: skip
 
 
 def test_an_eval_text_encoder_unlike_the_checkpoint_s_width_fails(tmp_path, small_data, trained):  # noqa: F811
     ckpt = torch.load(trained, weights_only=True)
-    assert ckpt["hyper_parameters"]["model_config"]["teacher_sem_dim"] == 64  # the builtin encoder is 64-d here
-    ckpt["hyper_parameters"]["model_config"]["teacher_sem_dim"] = 16
-    ckpt["state_dict"] = {k: t for k, t in ckpt["state_dict"].items() if not k.startswith("model.sem_expand")}
+    config = ckpt["hyper_parameters"]["model_config"]["init_args"]
+    assert config["teacher_sem_dim"] == 64  # the builtin encoder is 64-d here
+    config["teacher_sem_dim"] = 16
     from unisplat.models.unisplat import UniSplat
 
-    net = UniSplat(**{**ckpt["hyper_parameters"]["model_config"], "pretrained_encoder": None})
+    net = UniSplat.from_config(ckpt["hyper_parameters"]["model_config"])
     ckpt["state_dict"] = {f"model.{k}": t for k, t in net.state_dict().items()}
     torch.save(ckpt, tmp_path / "sem16.ckpt")
-    with pytest.raises(ValueError, match="but the model expands semantics to 16 dims"):
+    with pytest.raises(ValueError, match="expands semantics to 16 dims"):
         main(eval_args(small_data, tmp_path / "eval", tmp_path / "sem16.ckpt"))
 
 

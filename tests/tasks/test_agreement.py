@@ -25,13 +25,13 @@ def _data(tmp_path, image_size=None, sem_dim=16, height=32):
 def test_agreeing_settings_pass(tmp_path):
     check_model_data(MODEL, _data(tmp_path, image_size=(32, 32)), "train", needs_teacher_sem=True)
     check_model_data(MODEL, _data(tmp_path), "train", needs_teacher_sem=True)  # the shards' own resolution
-    check_model_data(MODEL, SimpleNamespace(), "train", needs_teacher_sem=True)  # nothing to compare
+    check_model_data(MODEL, SimpleNamespace(image_size=None), "train", needs_teacher_sem=True)  # nothing to compare
 
 
 def test_image_size_mismatch_names_both_sides(tmp_path):
-    with pytest.raises(ValueError, match=r"model.image_size is \[32, 32\] but data.image_size is \[64, 64\]"):
+    with pytest.raises(ValueError, match=r"image_size \[32, 32\] differs from the DataModule's image_size \[64, 64\]"):
         check_model_data(MODEL, _data(tmp_path, image_size=(64, 64)), "train", needs_teacher_sem=False)
-    with pytest.raises(ValueError, match=r"but the shards' resolution .* is \[48, 48\]"):
+    with pytest.raises(ValueError, match=r"image_size \[32, 32\] differs from the shards' native size \[48, 48\]"):
         check_model_data(MODEL, _data(tmp_path, height=48), "train", needs_teacher_sem=False)
 
 

@@ -37,7 +37,7 @@ def check_network(net: Any) -> None:
             raise ValueError(
                 f"UniSplat.gaussian_grid {list(grid)} must divide the patch grid {list(patches)} "
                 f"(image_size {list(net.image_size)} / patch_size {net.patch_size}) so each Gaussian token owns "
-                f"whole patches; e.g. gaussian_grid {list(patches)}"
+                f"whole patches (model.init_args.model.init_args.encoder.init_args.gaussian_grid); e.g. {list(patches)}"
             )
 
 

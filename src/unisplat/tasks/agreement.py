@@ -1,4 +1,4 @@
-"""Settings that must agree between the model and the data, checked once at set-up (DESIGN §5, §7).
+"""Settings that must agree between the model and the data, checked once at the task's set-up (DESIGN §5, §7).
 
 A mismatch fails before the first step with an error that names both sides, instead of a shape error deep
 inside a loss (or, worse, a silently resized image).
@@ -8,17 +8,6 @@ from __future__ import annotations
 
 from pathlib import Path
 from typing import Any
-
-
-def _data_image_size(datamodule: Any, index: dict[str, Any] | None) -> tuple[tuple[int, int], str] | None:
-    """The size the data loader delivers and where it comes from (the datamodule's ``image_size``, else the
-    shards' own resolution)."""
-    size = getattr(datamodule, "image_size", None)
-    if size is not None:
-        return (int(size[0]), int(size[1])), "data.image_size"
-    if index is not None and "height" in index and "width" in index:
-        return (int(index["height"]), int(index["width"])), "the shards' resolution (index.json height/width)"
-    return None
 
 
 def split_index(datamodule: Any, split: str) -> tuple[dict[str, Any], Path] | None:
@@ -32,15 +21,14 @@ def split_index(datamodule: Any, split: str) -> tuple[dict[str, Any], Path] | No
 
 
 def check_model_data(model: Any, datamodule: Any, split: str, needs_teacher_sem: bool) -> None:
-    """Raise ``ValueError`` naming both sides when the model's ``image_size`` differs from the data's, or (with
+    """Raise ``ValueError`` naming both sides when the model's ``image_size`` differs from the data's
+    (:func:`unisplat.callbacks.config_check.check_image_size`, the one image-size check), or (with
     ``needs_teacher_sem``) its ``teacher_sem_dim`` from the shards' teacher ``sem_dim``."""
+    from unisplat.callbacks.config_check import check_image_size
+
+    check_image_size(model, datamodule)
     found = split_index(datamodule, split)
     index, where = found if found is not None else (None, None)
-    data = _data_image_size(datamodule, index)
-    if data is not None and tuple(model.image_size) != data[0]:
-        raise ValueError(
-            f"model.image_size is {list(model.image_size)} but {data[1]} is {list(data[0])}; set both to the same size"
-        )
     sem_dim = None if index is None else index.get("sem_dim")
     if needs_teacher_sem and sem_dim is not None and int(sem_dim) != int(model.teacher_sem_dim):
         raise ValueError(
