@@ -8,7 +8,7 @@ import pytest
 
 from unisplat.data.inspect import format_report, inspect_shards, main
 from unisplat.data.schema import CLASSES, encode
-from unisplat.data.shards import END_MARKER, ShardWriter
+from unisplat.data.shards import ShardWriter
 from unisplat.viz import archetypes, read_recording
 
 V, H, W = 2, 8, 12
@@ -51,17 +51,13 @@ def write_set(out_dir, n: int, per_shard: int = 2) -> None:
 
 
 def write_raw_shard(path, samples: list[dict]) -> None:
-    """A tar written without validation (to plant bad samples), ending in the reader's end marker."""
+    """A tar written without validation (to plant bad samples)."""
     with tarfile.open(path, "w", format=tarfile.USTAR_FORMAT) as tar:
         for sample in samples:
             for suffix, data in encode(sample).items():
                 info = tarfile.TarInfo(f"{sample['__key__']}.{suffix}")
                 info.size = len(data)
                 tar.addfile(info, io.BytesIO(data))
-        marker = json.dumps({"samples": len(samples)}).encode()
-        info = tarfile.TarInfo(END_MARKER)
-        info.size = len(marker)
-        tar.addfile(info, io.BytesIO(marker))
 
 
 def test_report_counts_schema_and_classes(tmp_path):

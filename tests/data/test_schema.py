@@ -12,9 +12,10 @@ from unisplat.data.schema import CLASSES, SampleError, decode, encode, validate_
 
 def _assert_same(a: dict, b: dict) -> None:
     """Bit-exact equality of two samples (arrays: dtype, shape and bytes)."""
-    assert set(a) - {"__url__"} == set(b) - {"__url__"}
+    meta = {"__url__", "__schema__"}  # where and in which schema version a sample was read
+    assert set(a) - meta == set(b) - meta
     for name in a:
-        if name == "__url__":
+        if name in meta:
             continue
         x, y = a[name], b[name]
         if isinstance(x, dict):
@@ -72,7 +73,13 @@ CORRUPTIONS = [
     ("teacher dtype", "teacher.points", lambda p: p.astype(np.float32), "teacher.points", "float16"),
     ("box columns", "boxes", lambda b: b[:, :9], "boxes", "shape [*, 10]"),
     ("refer target", "refer", [{"text": "x", "target": 5, "distractors": 0}], "refer[0]", "box index"),
-    ("dotted key", "__key__", "scene.001", "__key__", "without dots"),
+    ("dotted key", "__key__", "scene.001", "__key__", "no '/', dots"),
+    ("slash key", "__key__", "scenes/a", "__key__", "no '/', dots"),
+    ("parent key", "__key__", "..", "__key__", "unsafe in a file name"),
+    ("space key", "__key__", "a b", "__key__", "letters, digits"),
+    ("dash-first key", "__key__", "-rf", "__key__", "starting with a letter or digit"),
+    ("empty key", "__key__", "", "__key__", "1-200"),
+    ("long key", "__key__", "a" * 201, "__key__", "1-200"),
     ("unknown field", "mask", np.zeros(3), "mask", "unknown field"),
 ]
 

@@ -54,7 +54,8 @@ def test_url_specs_brace_pipe_and_joins_read_the_same(tmp_path, samples):
 
 
 def _raw_shard(path, samples: list[dict], raw: dict[str, dict[str, bytes]] | None = None) -> str:
-    """A tar as ShardWriter writes it, but without validation; ``raw`` replaces some samples' files."""
+    """A tar of schema-v2 files as ShardWriter writes them, but without validation; ``raw`` replaces some
+    samples' files (plus a v1-style ``__end__`` member, which readers skip)."""
     with tarfile.open(path, "w") as tar:
         for s in samples:
             for suffix, data in (raw or {}).get(s["__key__"], encode(s)).items():
@@ -83,7 +84,7 @@ def _bad_file(name: str, fn):
 TAR_CORRUPTIONS = [
     ("bad dtype", _bad_file("cams.npy", lambda c: c.astype(np.float64)), "cams", "dtype float32"),
     ("bad shape", _bad_file("depth.npy", lambda d: d[:2]), "depth", "expected shape"),
-    ("missing key", lambda s: {k: v for k, v in encode(s).items() if k != "K.npy"}, "K.npy", "missing required file"),
+    ("missing key", lambda s: {k: v for k, v in encode(s).items() if k != "intrinsics.npy"}, "intrinsics.npy", "missing required file"),
     ("NaN camera", _bad_file("cams.npy", _nan_camera), "cams", "finite"),
     ("non-invertible pose", _bad_file("cams.npy", _singular_pose), "cams", "not invertible"),
 ]
@@ -107,15 +108,15 @@ def _member_offset(path, name: str) -> int:
         return tar.getmember(name).offset
 
 
-@pytest.mark.parametrize("where", ["inside a member", "between samples", "before the end marker"])
+@pytest.mark.parametrize("where", ["inside a member", "between samples"])
 def test_truncated_tar_names_the_shard(tmp_path, samples, where):
-    """The sample being read when the tar ends cannot be proven complete, so it is dropped with the error."""
+    """A cut is found from index.json's per-shard count; the sample being read when the tar ends cannot be
+    proven complete, so it is dropped with the error."""
     [url] = write_set(tmp_path, "train", samples[:3], samples_per_shard=3)
     data = open(url, "rb").read()
     cut = {
         "inside a member": _member_offset(url, "plane_2.depth.npy") + 700,
-        "between samples": _member_offset(url, "plane_2.json"),
-        "before the end marker": _member_offset(url, "__end__"),
+        "between samples": _member_offset(url, "plane_2.boxes.npy"),  # the first member of plane_2
     }[where]
     open(url, "wb").write(data[:cut])
     with pytest.raises(SampleError, match="truncated") as info:
@@ -123,9 +124,40 @@ def test_truncated_tar_names_the_shard(tmp_path, samples, where):
     assert info.value.shard == url and info.value.field == "tar" and url in str(info.value)
     complete = ["plane_0"] if where == "between samples" else ["plane_0", "plane_1"]
     assert info.value.key == {"between samples": "plane_1"}.get(where, "plane_2")
+    if where == "between samples":
+        assert "index.json lists 3 samples, the tar holds 2" in str(info.value)
     counter = SkipCounter()
     kept = [s["__key__"] for s in iter_samples([url, url], skip_bad=True, counter=counter)]
     assert kept == complete * 2 and counter.count == 2
+
+
+@pytest.mark.parametrize("member", ["plane_2.cams.npy", "plane_2.teacher.npz"])
+def test_cut_between_members_of_the_last_sample_is_truncation(tmp_path, samples, member):
+    """tarfile stops silently at a member boundary; the missing end-of-archive blocks give it away, even
+    when what is left of the sample would pass the schema (only its optional teacher file is cut off)."""
+    [url] = write_set(tmp_path, "train", samples[:3], samples_per_shard=3)
+    data, cut = open(url, "rb").read(), _member_offset(url, member)
+    open(url, "wb").write(data[:cut])
+    with pytest.raises(SampleError, match="truncated") as info:
+        list(iter_samples(url))
+    assert (info.value.shard, info.value.key, info.value.field) == (url, "plane_2", "tar")
+    counter = SkipCounter()
+    assert [s["__key__"] for s in iter_samples(url, skip_bad=True, counter=counter)] == ["plane_0", "plane_1"]
+    assert counter.count == 1
+
+
+def test_a_clean_cut_is_caught_in_a_loose_file_and_warned_about_once_for_a_pipe(tmp_path, samples, caplog):
+    [url] = write_set(tmp_path / "set", "train", samples[:3], samples_per_shard=3)
+    loose = tmp_path / "loose.tar"
+    data = open(url, "rb").read()
+    loose.write_bytes(data[: _member_offset(url, "plane_2.boxes.npy")])
+    with pytest.raises(SampleError, match="truncated"):  # no index, but no end-of-archive blocks either
+        list(iter_samples(str(loose)))
+    with caplog.at_level("WARNING", logger="unisplat.data.shards"):
+        for _ in range(2):  # a pipe's tar cannot be checked: what arrives is read, and that is said once
+            assert [s["__key__"] for s in iter_samples(f"pipe:cat {loose}")] == ["plane_0", "plane_1"]
+    warned = [r for r in caplog.records if "cannot be detected" in r.getMessage()]
+    assert len(warned) == 1 and "loose.tar" in warned[0].getMessage()
 
 
 def test_failing_pipe_command_is_a_shard_error(tmp_path):

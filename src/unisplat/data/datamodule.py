@@ -1,44 +1,89 @@
 """Streaming multi-view DataModule over webdataset shard sets (DESIGN §4.1, §8).
 
-Two reading modes, chosen by the split's view sampler:
+Every split is read by a ``webdataset.DataPipeline`` of webdataset's own stages, built inside each
+DataLoader worker. Two reading modes, chosen by the split's view sampler:
 
-- ``random`` (training): shards are split by rank, then by DataLoader worker (as ``wds.split_by_node`` /
-  ``wds.split_by_worker``, with the rank captured in the main process so spawn-started workers split
-  right too); each worker loops over its shards without end (``resampled``: draws them with
-  replacement), shuffles samples in a seeded buffer, and the loader cuts every epoch at the same number
-  of batches on every rank. Without ``resampled`` no sample is read on two ranks.
+- ``random`` (training): ``wds.SimpleShardList`` → ``wds.split_by_node`` (with the rank captured in the
+  main process, so spawn-started workers split right too) → ``wds.split_by_worker`` → a seeded
+  ``wds.shuffle`` of the worker's shards, repeated pass after pass; or, with ``resampled``,
+  ``wds.ResampledShards`` (shards drawn with replacement, seeded per rank, worker and epoch). Then
+  :func:`unisplat.data.shards.read_shards` (``wds.tarfile_to_samples`` with a handler, truncation checked
+  against ``index.json``), a seeded ``wds.shuffle`` buffer, ``wds.decode`` + validation, view
+  selection and ``wds.batched``. The loader cuts every epoch at the same number of batches on every
+  rank (``DataPipeline.with_epoch``). Without ``resampled`` no sample is read on two ranks.
 - ``index`` (evaluation): the non-null keys of ``evaluation_index.json`` are dealt to ranks by sample
   (key i -> rank i mod world), each rank's list is padded to the same length with repeats flagged
   ``valid=False``, and every sample is seen exactly once. Every worker reads every shard but decodes only
-  its own keys.
+  its own keys (``wds.select`` before ``wds.decode``).
 
 All randomness derives from ``seed`` and the epoch, so equal seeds give equal batches.
 """
 
 from __future__ import annotations
 
-import itertools
 import logging
 import math
+import os
 import random
-from collections.abc import Callable, Iterator
-from itertools import islice
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Literal
 
 import lightning as L
 import torch
+import webdataset as wds
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
-from webdataset.filters import shuffle as wds_shuffle
 
 from unisplat.types import Batch
 
 from .schema import CLASSES, SampleError
-from .shards import SkipCounter, expand_urls, index_urls, iter_shard, read_evaluation_index, read_index
-from .views import IndexViewSampler, RandomViewSampler, ViewSelection, collate_clips, prepare_clip
+from .shards import (
+    BadSamples,
+    SkipCounter,
+    decode_samples,
+    expand_urls,
+    index_urls,
+    read_evaluation_index,
+    read_index,
+    read_shards,
+    shard_counts,
+)
+from .views import IndexViewSampler, RandomViewSampler, collate_clips, prepare_clip
 
 log = logging.getLogger(__name__)
 SPLITS = ("train", "val", "test")
+
+
+@contextmanager
+def _rank_environment(rank: int, world_size: int):
+    """webdataset reads the rank from ``RANK`` / ``WORLD_SIZE`` before torch.distributed; set them for the
+    moment ``wds.split_by_node`` looks (a spawn-started worker has no process group to ask)."""
+    old = {name: os.environ.get(name) for name in ("RANK", "WORLD_SIZE")}
+    os.environ["RANK"], os.environ["WORLD_SIZE"] = str(rank), str(world_size)
+    try:
+        yield
+    finally:
+        for name, value in old.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
+def split_by_node(rank: int, world_size: int) -> Callable[[Iterable[dict]], Iterator[dict]]:
+    """``wds.split_by_node`` for the given (captured) rank, whatever the process it runs in."""
+
+    def stage(src: Iterable[dict]) -> Iterator[dict]:
+        shards = wds.split_by_node(src)
+        with _rank_environment(rank, world_size):  # split_by_node reads the rank at its first step
+            first = next(shards, None)
+        if first is None:
+            return
+        yield first
+        yield from shards
+
+    return stage
 
 
 class ClipStream(IterableDataset):
@@ -60,6 +105,7 @@ class ClipStream(IterableDataset):
         counter: SkipCounter | None = None,
         num_classes: int = len(CLASSES),
         context_range: tuple[int, int] | None = None,
+        expected: dict[str, int] | None = None,
     ) -> None:
         super().__init__()
         self.context_range = context_range
@@ -67,67 +113,53 @@ class ClipStream(IterableDataset):
         self.rank, self.world_size = rank, world_size
         self.resampled, self.shardshuffle, self.shuffle_buffer, self.seed = resampled, shardshuffle, shuffle_buffer, seed
         self.skip_bad, self.counter, self.num_classes = skip_bad, counter, num_classes
+        self.expected = shard_counts(urls) if expected is None else expected
         self.epoch = 0
         self.index_mode = isinstance(sampler, IndexViewSampler)
 
     def _rng(self, worker: int, *extra: object) -> random.Random:
         return random.Random("-".join(map(str, (self.seed, self.epoch, self.rank, worker, *extra))))
 
-    def _clip(self, sample: dict, selection: ViewSelection) -> dict:
-        return prepare_clip(sample, selection, self.image_size)
+    def _bad(self) -> BadSamples:
+        return BadSamples(self.skip_bad, self.counter)
 
-    def _samples(self, url: str, keys: set[str] | None = None) -> Iterator[dict]:
-        return iter_shard(url, self.skip_bad, self.counter, self.num_classes, keys)
-
-    def _read(self, urls: Iterator[str]) -> Iterator[dict]:
-        """Samples of the shards ``urls``; stops if a long run of shards yields nothing (all bad or empty)."""
-        empty_run = 0
-        for url in urls:
-            got = False
-            for sample in self._samples(url):
-                got = True
-                yield sample
-            empty_run = 0 if got else empty_run + 1
-            if empty_run > 2 * len(self.urls):
-                return
-
-    def _passes(self, worker: int, num_workers: int) -> Iterator[Iterator[dict]]:
-        """Sample streams shuffled separately: one endless resampled stream, or one per pass over this worker's
-        shards (split by rank, then by worker, as ``wds.split_by_node`` / ``wds.split_by_worker``)."""
+    def _shards(self, worker: int) -> list:
+        """The shard-list stages: resampled (with replacement), or split by rank and worker and shuffled."""
         if self.resampled:
-            rng = self._rng(worker, "resampled")
-            yield self._read(rng.choice(self.urls) for _ in itertools.count())
-            return
-        shards = list(islice(islice(self.urls, self.rank, None, self.world_size), worker, None, num_workers))
-        for repeat in itertools.count() if shards else ():
-            order = list(shards)
-            if self.shardshuffle:
-                self._rng(worker, "pass", repeat).shuffle(order)
-            yield self._read(iter(order))
+            worker_seed = self._rng(worker, "resampled").getrandbits(31)
+            return [wds.ResampledShards(self.urls, seed=self.seed, worker_seed=lambda: worker_seed, deterministic=True)]
+        stages = [wds.SimpleShardList(self.urls), split_by_node(self.rank, self.world_size), wds.split_by_worker]
+        if self.shardshuffle:
+            n = len(self.urls)
+            stages.append(wds.shuffle(n, initial=n, rng=self._rng(worker, "shards")))
+        return stages
 
-    def _random_clips(self, worker: int, num_workers: int) -> Iterator[dict]:
-        clips_made = 0
-        for repeat, stream in enumerate(self._passes(worker, num_workers)):
-            if self.shuffle_buffer > 1:
-                rng = self._rng(worker, "buffer", repeat)
-                stream = wds_shuffle(self.shuffle_buffer, initial=self.shuffle_buffer, rng=rng)(stream)
-            got = False
-            for sample in stream:
-                got = True
+    def _random_clips(self, worker: int) -> Iterator[dict]:
+        bad = self._bad()
+        buffer = self.shuffle_buffer
+        pipeline = wds.DataPipeline(
+            *self._shards(worker),
+            read_shards(self.expected, bad, max_empty=2 * len(self.urls) + 1),
+            wds.shuffle(buffer, initial=buffer, rng=self._rng(worker, "buffer")) if buffer > 1 else None,
+            *decode_samples(bad, self.num_classes),
+            self._select_views(worker, bad),
+        )
+        return iter(pipeline if self.resampled else pipeline.repeat())  # passes over this worker's shards
+
+    def _select_views(self, worker: int, bad: BadSamples) -> Callable[[Iterable[dict]], Iterator[dict]]:
+        def stage(samples: Iterable[dict]) -> Iterator[dict]:
+            clips_made = 0
+            for sample in samples:
                 try:
                     n_context = self._batch_context_views(worker, clips_made)
                     selection = self.sampler(sample["__key__"], int(sample["meta"]["views"]), self.epoch, n_context)
                 except ValueError as err:
-                    bad = SampleError(sample.get("__url__", "?"), sample["__key__"], "views", str(err))
-                    if not self.skip_bad:
-                        raise bad from err
-                    if self.counter is not None:
-                        self.counter.add(bad)
+                    bad(SampleError(sample.get("__url__", "?"), sample["__key__"], "views", str(err)))
                     continue
                 clips_made += 1
-                yield self._clip(sample, selection)
-            if not got:
-                return
+                yield prepare_clip(sample, selection, self.image_size)
+
+        return stage
 
     def _batch_context_views(self, worker: int, clips_made: int) -> int | None:
         """Context views for the batch this clip falls in: one uniform draw from ``context_range`` per batch
@@ -157,14 +189,20 @@ class ClipStream(IterableDataset):
         for key, valid in self.rank_items()[worker::num_workers]:
             wanted.setdefault(key, []).append(valid)
         seen: set[str] = set()
+        bad = self._bad()
+        pipeline = wds.DataPipeline(
+            wds.SimpleShardList(self.urls),
+            read_shards(self.expected, bad),
+            wds.select(lambda s: s["__key__"] in wanted and s["__key__"] not in seen),
+            *decode_samples(bad, self.num_classes),
+        )
         last = None
-        for url in self.urls:
-            for sample in self._samples(url, keys=set(wanted) - seen):
-                seen.add(sample["__key__"])
-                views = int(sample["meta"]["views"])
-                last = self._clip(sample, self.sampler(sample["__key__"], views))
-                for valid in wanted[sample["__key__"]]:
-                    yield {**last, "valid": valid}
+        for sample in pipeline:
+            seen.add(sample["__key__"])
+            views = int(sample["meta"]["views"])
+            last = prepare_clip(sample, self.sampler(sample["__key__"], views), self.image_size)
+            for valid in wanted[sample["__key__"]]:
+                yield {**last, "valid": valid}
         missing = sorted(set(wanted) - seen)
         if not missing:
             return
@@ -182,22 +220,16 @@ class ClipStream(IterableDataset):
     def __iter__(self) -> Iterator[Batch]:
         info = get_worker_info()
         worker, num_workers = (info.id, info.num_workers) if info is not None else (0, 1)
-        clips = self._index_clips(worker, num_workers) if self.index_mode else self._random_clips(worker, num_workers)
-        batch: list[dict] = []
-        for clip in clips:
-            batch.append(clip)
-            if len(batch) == self.batch_size:
-                yield collate_clips(batch)
-                batch = []
-        if batch and self.index_mode:
-            yield collate_clips(batch)
+        clips = self._index_clips(worker, num_workers) if self.index_mode else self._random_clips(worker)
+        return iter(wds.batched(self.batch_size, collation_fn=collate_clips, partial=self.index_mode)(clips))
 
 
 class EpochLoader(DataLoader):
     """A DataLoader over a :class:`ClipStream` that yields exactly ``num_batches`` batches per epoch.
 
     It sets the stream's epoch (``epoch_fn``, else its own iteration count) before each epoch; with
-    ``repeat`` it restarts the stream if it ends early (like ``wds.WebLoader.with_epoch``).
+    ``repeat`` the epoch is ``wds.DataPipeline(loader).with_epoch(num_batches)``: the stream restarts if
+    it ends early, and an epoch that cannot be filled raises rather than giving one rank fewer batches.
     """
 
     def __init__(
@@ -218,18 +250,18 @@ class EpochLoader(DataLoader):
     def __iter__(self) -> Iterator[Batch]:
         self.dataset.epoch = self.epoch_fn() if self.epoch_fn is not None else self.iterations
         self.iterations += 1
+        if not self.repeat:
+            yield from DataLoader.__iter__(self)
+            return
         produced = 0
-        while produced < self.num_batches:
-            fresh = 0
-            for batch in super().__iter__():
-                yield batch
-                produced, fresh = produced + 1, fresh + 1
-                if produced == self.num_batches:
-                    return
-            if not self.repeat:
-                return
-            if fresh == 0:
-                raise RuntimeError(f"rank {self.dataset.rank}: no batches from {len(self.dataset.urls)} shards")
+        for batch in wds.DataPipeline(lambda: DataLoader.__iter__(self)).with_epoch(self.num_batches):
+            produced += 1
+            yield batch
+        if produced < self.num_batches:
+            raise RuntimeError(
+                f"rank {self.dataset.rank}: {len(self.dataset.urls)} shards gave {produced} of "
+                f"{self.num_batches} batches (all bad or empty?)"
+            )
 
 
 def _rank_and_world(trainer) -> tuple[int, int]:
@@ -404,6 +436,7 @@ class MultiViewDataModule(L.LightningDataModule):
             shardshuffle=train and self.shardshuffle, shuffle_buffer=self.shuffle_buffer if train else 0,
             seed=self.seed, skip_bad=self.skip_bad, counter=counter, num_classes=num_classes,
             context_range=(self.n_context, self.n_context_max) if train and self.n_context_max else None,
+            expected=shard_counts(urls),
         )  # fmt: skip
         if stream.index_mode:
             return EpochLoader(stream, stream.num_index_batches(self.num_workers), self.num_workers, repeat=False)

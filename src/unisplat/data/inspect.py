@@ -1,7 +1,8 @@
 """``unisplat data inspect SHARDS [--rerun out.rrd]``: validate every sample of a shard set and summarise it.
 
-Reads with :func:`unisplat.data.shards.iter_samples` (every sample validated against the schema), reports
-counts per shard, the fields present, views and resolution, the class histogram of the labels and the
+Reads with :func:`unisplat.data.shards.iter_samples` (every sample validated against the schema, every
+shard's count checked against ``index.json``), reports the schema version it read (per sample, and the
+index's), counts per shard, the fields present, views and resolution, the class histogram of the labels and the
 boxes, checks the counts against ``index.json``, and optionally writes a Rerun recording of the first
 scenes (views, depth as a point cloud, labels with class colours, camera frusta, boxes) on a ``scene``
 timeline. Heavy libraries (rerun, torch) are imported only when a recording is asked for.
@@ -64,7 +65,8 @@ def inspect_shards(
         skip_bad: skip and count bad samples instead of raising :class:`SampleError` (shard, key, field).
 
     Returns:
-        ``{"shards": [{"url", "samples", "skipped"}], "samples", "skipped", "errors", "fields", "teacher_fields",
+        ``{"shards": [{"url", "samples", "skipped"}], "samples", "skipped", "errors", "schema_versions" (samples
+        read per schema version), "index_schema_version", "fields", "teacher_fields",
         "views", "resolutions", "sem_dims", "datasets", "classes", "class_pixels", "boxes", "box_classes",
         "index", "index_problems", "recording"}``.
     """
@@ -88,6 +90,7 @@ def inspect_shards(
         raise
     report = stats.report()
     report.update(skipped=errors.count, errors=errors.errors, index=index)
+    report["index_schema_version"] = index.get("schema_version") if index else None
     report["index_problems"] = _index_problems(index, report, len(shard_urls)) if index else []
     report["recording"] = recording.close(publish=True) if recording is not None else None
     return report
@@ -106,11 +109,13 @@ class _Stats:
         self.resolutions: Counter = Counter()
         self.sem_dims: Counter = Counter()
         self.datasets: Counter = Counter()
+        self.versions: Counter = Counter()
         self.class_pixels = np.zeros(len(classes) + 1, dtype=np.int64)
         self.box_classes = np.zeros(len(classes) + 1, dtype=np.int64)
 
     def add(self, sample: dict) -> None:
         self.samples += 1
+        self.versions[int(sample["__schema__"])] += 1
         self.fields.update(k for k in sample if not k.startswith("__"))
         meta = sample["meta"]
         self.views[int(meta["views"])] += 1
@@ -132,6 +137,7 @@ class _Stats:
         return {
             "shards": self.shards,
             "samples": self.samples,
+            "schema_versions": dict(sorted(self.versions.items())),
             "fields": dict(sorted(self.fields.items())),
             "teacher_fields": dict(sorted(self.teacher_fields.items())),
             "views": dict(sorted(self.views.items())),
@@ -151,6 +157,9 @@ def _index_problems(index: dict[str, Any], report: dict[str, Any], n_shards: int
     found = report["samples"] + report["skipped"]
     if index["samples"] != found and n_shards == len(index["shards"]):
         problems.append(f"index.json lists {index['samples']} samples, the shards hold {found} readable ones")
+    v1 = report["schema_versions"].get(1, 0)
+    if index.get("schema_version") == 2 and v1:
+        problems.append(f"index.json says schema v2, {v1} samples are in schema v1")
     for name, value in (("views", index["views"]), ("resolution", f"{index['height']}x{index['width']}")):
         seen = report["views" if name == "views" else "resolutions"]
         if seen and set(seen) != {value}:
@@ -200,6 +209,9 @@ def format_report(report: dict[str, Any]) -> str:
     lines = [f"samples: {report['samples']} valid, {report['skipped']} skipped, in {len(report['shards'])} shard(s)"]
     for s in report["shards"]:
         lines.append(f"  {s['url']}: {s['samples']} samples" + (f", {s['skipped']} skipped" if s["skipped"] else ""))
+    versions = ", ".join(f"v{v} ({n} samples)" for v, n in report["schema_versions"].items()) or "none"
+    stated = report["index_schema_version"]
+    lines.append(f"schema: read {versions}" + (f"; index.json says v{stated}" if stated is not None else "; no index.json"))
     lines.append(f"datasets: {report['datasets']}")
     lines.append(f"views: {report['views']}   resolution (HxW): {report['resolutions']}")
     lines.append(f"fields (samples holding each): {report['fields']}")

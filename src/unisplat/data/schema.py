@@ -1,9 +1,37 @@
 """The shard sample schema (DESIGN §4.1): validation and the webdataset per-file encoding of one clip.
 
-A sample is a plain dict of numpy arrays for one scene clip of V views (see DESIGN §4.1 for the table).
-:func:`validate_sample` checks dtypes, shapes and geometric sanity and raises :class:`SampleError`
-naming the shard, the key and the field; :func:`encode` / :func:`decode` map the dict to and from the
-``{suffix: bytes}`` files webdataset groups by key (``<key>.<suffix>`` inside a tar).
+A sample is a plain dict of numpy arrays for one scene clip of V views::
+
+    {"__key__": str, "meta": {...}, "rgb": uint8 [V,H,W,3], "cams": float32 [V,4,4], "K": float32 [V,3,3],
+     optional "depth", "label", "teacher": {...}, "boxes", "occ", "refer"}
+
+(see DESIGN §4.1 for the table). :func:`validate_sample` checks dtypes, shapes and geometric sanity and
+raises :class:`SampleError` naming the shard, the key and the field; :func:`encode` maps the dict to the
+``{suffix: bytes}`` files webdataset groups by key (``<key>.<suffix>`` inside a tar) and
+:func:`decode` maps them back (through :func:`decode_file` per file, then :func:`assemble`).
+
+Schema version 2 (written now) stores every field under a lower-case file name, so webdataset's
+reader (which lower-cases suffixes) and any other tar reader see the names as written:
+
+=========  ==========================  =====================================
+field      v2 file                     v1 file (still read)
+=========  ==========================  =====================================
+meta       ``<key>.meta.json``         ``<key>.json``
+rgb        ``<key>.rgb.<i>.png|jpg``   same
+cams       ``<key>.cams.npy``          same
+K          ``<key>.intrinsics.npy``    ``<key>.K.npy`` (read as ``k.npy``)
+depth      ``<key>.depth.npy``         same
+label      ``<key>.label.npy``         same
+teacher    ``<key>.teacher.npz``       same
+boxes      ``<key>.boxes.npy``         same
+occ        ``<key>.occ.npy``           same
+refer      ``<key>.refer.json``        same
+=========  ==========================  =====================================
+
+v1 shards also end in an ``__end__`` member, which every reader skips. The version a sample was read
+in is kept in its ``__schema__`` entry. Sample keys are checked by :func:`check_key`: letters, digits,
+``_`` and ``-`` only (no ``/``, no dots, nothing a file name cannot hold), because webdataset splits the
+key at the first dot and later writers use keys as output file names.
 """
 
 from __future__ import annotations
@@ -18,16 +46,34 @@ from PIL import Image
 
 from unisplat.classes import CLASSES
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 
-ARRAY_FIELDS = ("cams", "K", "depth", "label", "boxes", "occ")  # stored as <key>.<field>.npy
+ARRAY_FIELDS = ("cams", "K", "depth", "label", "boxes", "occ")  # stored as <key>.<file>.npy
 TEACHER_ARRAYS = ("pose_enc", "points", "conf", "sem")
 TEACHER_STRINGS = ("names", "versions")
 OPTIONAL_FIELDS = ("depth", "label", "teacher", "boxes", "occ", "refer")
 REQUIRED_FIELDS = ("meta", "rgb", "cams", "K")
+FILES_V2: dict[str, str] = {
+    "meta": "meta.json", "cams": "cams.npy", "K": "intrinsics.npy", "depth": "depth.npy", "label": "label.npy",
+    "teacher": "teacher.npz", "boxes": "boxes.npy", "occ": "occ.npy", "refer": "refer.json",
+}  # fmt: skip
+FILES_V1: dict[str, str] = {**FILES_V2, "meta": "json", "K": "k.npy"}  # as webdataset's reader names them
+KEY_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_\-]{0,199}")
 _RGB_FILE = re.compile(r"^rgb\.(\d+)\.(png|jpg|jpeg)$")
 _ROTATION_TOL = 1e-3
 OCC_IGNORE = 255  # occupancy label of voxels that are not scored (unmapped classes, unseen voxels)
+
+
+def check_key(key: Any) -> str | None:
+    """Why ``key`` cannot be a sample key (None if it can): 1–200 letters, digits, ``_`` or ``-``, starting
+    with a letter or digit (no ``/``, ``..``, dots, spaces or other characters unsafe in a file name)."""
+    if not isinstance(key, str) or not KEY_PATTERN.fullmatch(key):
+        return (
+            "expected 1-200 letters, digits, '_' or '-' starting with a letter or digit (no '/', dots or other "
+            f"characters unsafe in a file name; webdataset splits keys at the first dot), got {key!r}"
+        )
+    return None
 
 
 class SampleError(ValueError):
@@ -197,8 +243,9 @@ def validate_sample(sample: dict, where: str, num_classes: int = len(CLASSES)) -
     def fail(field: str, problem: str):
         raise SampleError(where, key_str, field, problem)
 
-    if not isinstance(key, str) or not key or "." in key:
-        fail("__key__", f"expected a non-empty string without dots (webdataset splits at the first dot), got {key!r}")
+    problem = check_key(key)
+    if problem:
+        fail("__key__", problem)
     for name in REQUIRED_FIELDS:
         if name not in sample:
             fail(name, "missing required field")
@@ -228,45 +275,118 @@ def _png_bytes(img: np.ndarray) -> bytes:
 
 
 def encode(sample: dict) -> dict[str, bytes]:
-    """The webdataset files of a (validated) sample: ``{suffix: bytes}``, e.g. ``"rgb.0.png"``, ``"cams.npy"``."""
-    files: dict[str, bytes] = {"json": json.dumps(sample["meta"], sort_keys=True).encode()}
+    """The schema-v2 webdataset files of a (validated) sample: ``{suffix: bytes}``, e.g. ``"rgb.0.png"``,
+    ``"intrinsics.npy"`` (:data:`FILES_V2`); ``__`` entries of the sample are not written."""
+    files: dict[str, bytes] = {FILES_V2["meta"]: json.dumps(sample["meta"], sort_keys=True).encode()}
     for i, img in enumerate(sample["rgb"]):
         files[f"rgb.{i}.png"] = _png_bytes(img)
     for name in ARRAY_FIELDS:
         if name in sample:
-            files[f"{name}.npy"] = _npy_bytes(sample[name])
+            files[FILES_V2[name]] = _npy_bytes(sample[name])
     if "teacher" in sample:
         teacher = sample["teacher"]
         buf = io.BytesIO()
         arrays = {k: np.ascontiguousarray(teacher[k]) for k in TEACHER_ARRAYS if k in teacher}
         arrays.update({k: np.array(teacher[k]) for k in TEACHER_STRINGS})  # 0-d unicode arrays, no pickle
         np.savez_compressed(buf, **arrays)
-        files["teacher.npz"] = buf.getvalue()
+        files[FILES_V2["teacher"]] = buf.getvalue()
     if "refer" in sample:
-        files["refer.json"] = json.dumps(sample["refer"]).encode()
+        files[FILES_V2["refer"]] = json.dumps(sample["refer"]).encode()
     return files
 
 
-def _load_npy(data: bytes, fail, field: str) -> np.ndarray:
+def decode_file(name: str, data: bytes) -> Any:
+    """One file of a sample decoded without running code: ``.npy``/``.npz`` with ``allow_pickle=False``
+    (npz members as a dict of writable arrays), ``.json``, ``.png``/``.jpg`` as writable uint8 RGB arrays.
+
+    ``name`` is the lower-cased suffix (``"intrinsics.npy"``). Returns None for a name this schema does
+    not know (left to :func:`assemble` to report); raises ValueError for an unreadable file.
+    """
+    ext = name.rsplit(".", 1)[-1]
     try:
-        return np.load(io.BytesIO(data), allow_pickle=False)
-    except (ValueError, OSError, EOFError) as err:
-        fail(field, f"unreadable .npy file ({err})")
+        if ext == "npy":
+            return np.load(io.BytesIO(data), allow_pickle=False)
+        if ext == "npz":
+            with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+                return {member: npz[member] for member in npz.files}
+        if ext == "json":
+            return json.loads(data)
+        if _RGB_FILE.match(name):
+            with Image.open(io.BytesIO(data)) as img:
+                mode = img.mode
+                image = np.array(img) if mode == "RGB" else None
+    except Exception as err:  # zipfile / zlib / PIL / numpy raise their own types for corrupt bytes
+        raise ValueError(f"unreadable .{ext} file ({type(err).__name__}: {err})") from err
+    if _RGB_FILE.match(name):
+        if image is None:
+            raise ValueError(f"expected an 8-bit RGB image, got mode {mode}")
+        return image
+    return None
 
 
-def _load_teacher(data: bytes, fail) -> dict:
-    try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
-            teacher = {name: npz[name] for name in npz.files}
-    except Exception as err:  # zipfile/zlib/numpy all raise their own types for a corrupt archive
-        fail("teacher.npz", f"unreadable .npz archive ({type(err).__name__}: {err})")
-    for name in TEACHER_STRINGS:
-        if name in teacher:
-            teacher[name] = str(teacher[name]) if teacher[name].ndim == 0 else teacher[name]
-    return teacher
+def webdataset_decoder(key: str, data: bytes) -> Any:
+    """:func:`decode_file` as a ``webdataset.decode`` handler (webdataset passes ``"." + suffix``)."""
+    return decode_file(key[1:] if key.startswith(".") else key, data)
 
 
-def _load_rgb(files: dict[str, bytes], views: int, fail) -> np.ndarray:
+def sample_version(names) -> int | None:
+    """The schema version a sample's file names (lower-cased suffixes) are in, or None if neither."""
+    names = set(names)
+    v2 = bool(names & {FILES_V2["meta"], FILES_V2["K"]})
+    v1 = bool(names & {FILES_V1["meta"], FILES_V1["K"]})
+    return None if v1 == v2 else (2 if v2 else 1)
+
+
+def assemble(files: dict[str, Any], where: str | None = None) -> dict:
+    """A sample dict from its files decoded by :func:`decode_file` (``{"__key__", suffix: value}``, suffixes
+    lower-cased as webdataset gives them), in schema v1 or v2. ``where`` defaults to ``__url__``.
+
+    Missing or unexpected files raise :class:`SampleError`; the result is not validated here (see
+    :func:`validate_sample`). The version read is stored as ``sample["__schema__"]``.
+    """
+    key = str(files.get("__key__", "?"))
+    where = where or str(files.get("__url__", "?"))
+
+    def fail(field: str, problem: str):
+        raise SampleError(where, key, field, problem)
+
+    names = [n for n in files if not n.startswith("__")]
+    version = sample_version(names)
+    if version is None:
+        fail("meta", f"expected {key}.{FILES_V2['meta']} (schema 2) or {key}.json (schema 1), found files {names}")
+    table = FILES_V2 if version == 2 else FILES_V1
+    known = set(table.values())
+    for name in names:
+        if name not in known and not _RGB_FILE.match(name):
+            fail(name, f"unexpected file {key}.{name} (schema {version} files: {sorted(known)}, rgb.<i>.png)")
+    for field in ("meta", "cams", "K"):
+        if table[field] not in files:
+            fail(table[field], f"missing required file {key}.{table[field]}")
+    for name in names:
+        if isinstance(files[name], (bytes, bytearray)):
+            fail(name, "file was not decoded (decode it with unisplat.data.schema.decode_file)")
+    meta = files[table["meta"]]
+    if not isinstance(meta, dict) or isinstance(meta.get("views"), bool) or not isinstance(meta.get("views"), int):
+        fail("meta.views", f"expected a JSON object with an integer 'views', got {meta!r}")
+    sample: dict[str, Any] = {"__key__": key, "__schema__": version, "meta": meta}
+    sample["rgb"] = _stack_rgb(files, meta["views"], fail)
+    if "__url__" in files:
+        sample["__url__"] = files["__url__"]
+    for name in ARRAY_FIELDS:
+        if table[name] in files:
+            sample[name] = files[table[name]]
+    if table["teacher"] in files:
+        teacher = dict(files[table["teacher"]])
+        for name in TEACHER_STRINGS:
+            if isinstance(teacher.get(name), np.ndarray) and teacher[name].ndim == 0:
+                teacher[name] = str(teacher[name])
+        sample["teacher"] = teacher
+    if table["refer"] in files:
+        sample["refer"] = files[table["refer"]]
+    return sample
+
+
+def _stack_rgb(files: dict[str, Any], views: int, fail) -> np.ndarray:
     by_view: dict[int, str] = {}
     for name in files:
         match = _RGB_FILE.match(name)
@@ -274,15 +394,7 @@ def _load_rgb(files: dict[str, bytes], views: int, fail) -> np.ndarray:
             by_view[int(match.group(1))] = name
     if sorted(by_view) != list(range(views)):
         fail("rgb", f"expected files rgb.0.png .. rgb.{views - 1}.png (meta.views = {views}), found {sorted(by_view)}")
-    images = []
-    for i in range(views):
-        try:
-            with Image.open(io.BytesIO(files[by_view[i]])) as img:
-                if img.mode != "RGB":
-                    fail(by_view[i], f"expected an 8-bit RGB image, got mode {img.mode}")
-                images.append(np.array(img))
-        except (OSError, SyntaxError) as err:
-            fail(by_view[i], f"unreadable image ({err})")
+    images = [files[by_view[i]] for i in range(views)]
     if len({im.shape for im in images}) != 1:
         fail("rgb", f"views differ in size: {[im.shape for im in images]}")
     return np.stack(images)
@@ -291,44 +403,39 @@ def _load_rgb(files: dict[str, bytes], views: int, fail) -> np.ndarray:
 def decode(files: dict[str, Any], where: str | None = None) -> dict:
     """A sample dict (numpy, writable arrays) from webdataset's grouped files ``{"__key__", suffix: bytes}``.
 
-    ``where`` defaults to the sample's ``__url__``. Missing or unreadable files raise :class:`SampleError`;
-    the result is not validated here (see :func:`validate_sample`).
+    Suffixes are lower-cased first (as webdataset does), so raw tar names of either schema version work.
+    ``where`` defaults to the sample's ``__url__``. Missing, unexpected or unreadable files raise
+    :class:`SampleError`; the result is not validated here (see :func:`validate_sample`).
     """
     key = str(files.get("__key__", "?"))
     where = where or str(files.get("__url__", "?"))
-    files = {name if name.startswith("__") else name.lower(): data for name, data in files.items()}  # as webdataset
-
-    def fail(field: str, problem: str):
-        raise SampleError(where, key, field, problem)
-
-    arrays = {f"{name.lower()}.npy": name for name in ARRAY_FIELDS}
-    known = {"json", "teacher.npz", "refer.json", *arrays}
-    for name in files:
-        if not name.startswith("__") and name not in known and not _RGB_FILE.match(name):
-            fail(name, f"unexpected file {key}.{name}")
-    for name in ("json", "cams.npy", "k.npy"):
-        if name not in files:
-            fail(arrays.get(name, name) + (".npy" if name in arrays else ""), f"missing required file {key}.{name}")
-    try:
-        meta = json.loads(files["json"])
-    except (ValueError, UnicodeDecodeError) as err:
-        fail("json", f"unreadable JSON ({err})")
-    if not isinstance(meta, dict) or not isinstance(meta.get("views"), int):
-        fail("meta.views", f"expected a JSON object with an integer 'views', got {meta!r}")
-    sample: dict[str, Any] = {"__key__": key, "meta": meta, "rgb": _load_rgb(files, meta["views"], fail)}
-    if "__url__" in files:
-        sample["__url__"] = files["__url__"]
-    for file_name, name in arrays.items():
-        if file_name in files:
-            sample[name] = _load_npy(files[file_name], fail, f"{name}.npy")
-    if "teacher.npz" in files:
-        sample["teacher"] = _load_teacher(files["teacher.npz"], fail)
-    if "refer.json" in files:
+    decoded: dict[str, Any] = {}
+    for name, data in files.items():
+        if name.startswith("__"):
+            decoded[name] = data
+            continue
+        name = name.lower()
         try:
-            sample["refer"] = json.loads(files["refer.json"])
-        except (ValueError, UnicodeDecodeError) as err:
-            fail("refer.json", f"unreadable JSON ({err})")
-    return sample
+            value = decode_file(name, data)
+        except ValueError as err:
+            raise SampleError(where, key, name, str(err)) from err
+        decoded[name] = data if value is None else value
+    return assemble(decoded, where)
 
 
-__all__ = ["CLASSES", "SCHEMA_VERSION", "SampleError", "validate_sample", "encode", "decode"]
+__all__ = [
+    "CLASSES",
+    "FILES_V1",
+    "FILES_V2",
+    "READABLE_VERSIONS",
+    "SCHEMA_VERSION",
+    "SampleError",
+    "assemble",
+    "check_key",
+    "decode",
+    "decode_file",
+    "encode",
+    "sample_version",
+    "validate_sample",
+    "webdataset_decoder",
+]

@@ -1,39 +1,69 @@
-"""Shard sets on disk (DESIGN §4.1): atomic webdataset tar writing, ``index.json``, and a validating reader.
+"""Shard sets: written with ``webdataset.TarWriter``, read through webdataset's pipeline stages.
 
-A shard set is a folder of ``<split>-%06d.tar`` files plus ``index.json`` (written last, so its presence
-means the set is complete) and, for evaluation splits, ``evaluation_index.json``. Every tar ends with a
-``__end__`` member holding its sample count (webdataset skips ``__*__`` names), so a truncated tar is
-detected even when it was cut between two samples. Readers take webdataset URL specs: paths, ``pipe:``
-commands, brace patterns (``train-{000000..000009}.tar``), ``::``-joined strings and lists.
+A shard set is a folder of ``<split>-%06d.tar`` files plus ``index.json`` (schema version, sample count
+per shard and in all, views, resolution, class list, ``sem_dim``, shard names; DESIGN §4.1) and, for
+evaluation splits, ``evaluation_index.json``. Any webdataset reader reads the tars
+(``webdataset.WebDataset(urls)`` gives ``meta.json``, ``rgb.0.png``, ``intrinsics.npy``, ... per sample;
+see :mod:`unisplat.data.schema` for the files).
+
+Writer API (what converters and teachers use; small and stable):
+
+- ``with ShardWriter(out_dir, split, samples_per_shard=256, meta={...}, classes=CLASSES) as w:
+  w.write(sample)`` — validates each sample dict, writes ``<split>-%06d.tar`` through
+  ``webdataset.TarWriter`` as ``<name>.tmp`` + fsync + rename, and ``index.json`` last on a clean exit.
+  An existing ``index.json`` is removed on entry and an exception inside the block leaves no index,
+  so an interrupted write never looks complete.
+- ``write_evaluation_index(out_dir, {key: None | {"context": [...], "target": [...], "overlap": ..., "tag": ...}})``
+  — write it before the writer's block ends (the index marks a set complete).
+- ``iter_shard(url)`` — the decoded, validated sample dicts of one shard (the form ``write`` takes).
+- ``rewrite_shard(src, transform, dst=None)`` — one shard rewritten atomically in schema v2, each sample
+  through ``transform(sample) -> sample`` (same key, same order; e.g. teacher fields added); then
+  ``update_index(shard_dir, {...})`` records what changed (``sem_dim``, teachers, ``schema_version``).
+- ``read_index``, ``write_index``, ``read_evaluation_index``, ``index_urls``, ``shard_name``.
+
+Reading (:func:`iter_samples`, and the DataModule) is a ``webdataset.DataPipeline`` of webdataset's
+stages: a shard list, :func:`read_shards` (``webdataset.tarfile_to_samples`` with a handler, one shard
+at a time), ``webdataset.decode`` with :func:`unisplat.data.schema.webdataset_decoder` (no pickle, no
+torch.load: webdataset's default handlers are not used) and a validating ``webdataset.map``. A shard
+cut between two samples is caught by comparing the samples read with ``index.json``'s per-shard count
+(``shard_samples``); where no ``index.json`` lies beside the shards (``pipe:`` or other URLs) a
+warning says, once, that a clean cut cannot be detected there. URL specs: paths, ``pipe:`` commands,
+brace patterns (``train-{000000..000009}.tar``), ``::``-joined strings and lists.
 """
 
 from __future__ import annotations
 
-import io
 import json
 import logging
 import multiprocessing
 import os
 import re
-import tarfile
-import zlib
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
-from webdataset.gopen import gopen
+import webdataset as wds
+from webdataset.autodecode import DecodingError
 from webdataset.shardlists import expand_urls as _wds_expand_urls
 
 from unisplat.files import write_text_atomic
 
-from .schema import CLASSES, SCHEMA_VERSION, SampleError, decode, encode, validate_sample
+from .schema import (
+    CLASSES,
+    READABLE_VERSIONS,
+    SCHEMA_VERSION,
+    SampleError,
+    assemble,
+    check_key,
+    encode,
+    validate_sample,
+    webdataset_decoder,
+)
 
 log = logging.getLogger(__name__)
 
-END_MARKER = "__end__"
 INDEX_FILE = "index.json"
 EVALUATION_INDEX_FILE = "evaluation_index.json"
-_TAR_ERRORS = (tarfile.TarError, OSError, EOFError, zlib.error)
 
 
 def shard_name(split: str, index: int) -> str:
@@ -44,19 +74,60 @@ def _write_json_atomic(path: Path, obj: Any) -> None:
     write_text_atomic(path, json.dumps(obj, indent=1, sort_keys=True))
 
 
-def _tar_add(tar: tarfile.TarFile, name: str, data: bytes) -> None:
-    info = tarfile.TarInfo(name)
-    info.size, info.mtime, info.mode = len(data), 0, 0o644  # fixed metadata: identical bytes per run
-    tar.addfile(info, io.BytesIO(data))
+class _AtomicTar:
+    """A ``webdataset.TarWriter`` into ``<path>.tmp``; :meth:`commit` fsyncs and renames it to ``path``."""
+
+    def __init__(self, path: Path) -> None:
+        self.path, self.tmp = path, path.with_name(path.name + ".tmp")
+        self.file = open(self.tmp, "wb")
+        # fixed metadata: the same samples give the same bytes on every run
+        self.writer = wds.TarWriter(self.file, encoder=False, mtime=0, mode=0o644, user="unisplat", group="unisplat")
+
+    def write(self, sample: dict) -> None:
+        self.writer.write({"__key__": sample["__key__"], **encode(sample)})
+
+    def commit(self) -> None:
+        self.writer.close()
+        self.file.flush()
+        os.fsync(self.file.fileno())
+        self.file.close()
+        os.replace(self.tmp, self.path)
+
+    def abort(self) -> None:
+        try:
+            self.writer.close()
+        finally:
+            self.file.close()
+            self.tmp.unlink(missing_ok=True)
+
+
+def _layout(sample: dict) -> dict[str, Any]:
+    meta, sem = sample["meta"], sample.get("teacher", {}).get("sem")
+    return {
+        "views": meta["views"],
+        "height": meta["height"],
+        "width": meta["width"],
+        "sem_dim": None if sem is None else int(sem.shape[1]),
+    }
+
+
+def _check_layout(expected: dict[str, Any] | None, sample: dict, where: str) -> dict[str, Any]:
+    layout = _layout(sample)
+    for name, value in layout.items():
+        if expected is not None and value != expected[name]:
+            raise SampleError(where, sample["__key__"], name, f"expected {expected[name]} as in this set, got {value}")
+    return expected or layout
 
 
 class ShardWriter:
-    """Write validated samples into ``<out_dir>/<split>-%06d.tar`` shards, atomically.
+    """Write validated samples into ``<out_dir>/<split>-%06d.tar`` shards (``webdataset.TarWriter``), atomically.
 
-    Use as a context manager. Each tar is written as ``<name>.tmp`` and renamed when full or on exit;
-    ``index.json`` (counts, views, resolution, classes, ``sem_dim``, schema version, shard names) is written
-    last. An existing ``index.json`` is removed on entry, and an exception inside the ``with`` block removes
-    the partial tar and writes no index, so an interrupted generation never looks complete.
+    Use as a context manager. Each tar is written as ``<name>.tmp``, fsynced and renamed when full or on
+    exit; ``index.json`` (schema version, counts per shard and in all, views, resolution, classes,
+    ``sem_dim``, shard names, plus ``meta``) is written last. An existing ``index.json`` is removed on
+    entry, and an exception inside the ``with`` block removes the partial tar and writes no index, so an
+    interrupted generation never looks complete. Stale shards of the split from an earlier write are
+    removed on a clean exit.
 
     Args:
         out_dir: folder of the shard set (created if missing).
@@ -82,7 +153,7 @@ class ShardWriter:
         self.meta, self.classes = dict(meta or {}), list(classes)
         self.shards: list[str] = []
         self.shard_samples: list[int] = []
-        self._tar: tarfile.TarFile | None = None
+        self._tar: _AtomicTar | None = None
         self._in_shard = 0
         self._keys: set[str] = set()
         self._layout: dict[str, Any] | None = None
@@ -96,50 +167,28 @@ class ShardWriter:
         """Validate ``sample`` (raises :class:`SampleError`) and append it to the current shard."""
         where = str(self.out_dir / shard_name(self.split, len(self.shards)))
         validate_sample(sample, where, num_classes=len(self.classes))
-        self._check_layout(sample, where)
+        self._layout = _check_layout(self._layout, sample, where)
         if sample["__key__"] in self._keys:
             raise SampleError(where, sample["__key__"], "__key__", "duplicate key in this shard set")
         self._keys.add(sample["__key__"])
         if self._tar is None:
-            self._tar = tarfile.open(self._tmp_path(), mode="w", format=tarfile.USTAR_FORMAT)
-        for suffix, data in encode(sample).items():
-            _tar_add(self._tar, f"{sample['__key__']}.{suffix}", data)
+            self._tar = _AtomicTar(self.out_dir / shard_name(self.split, len(self.shards)))
+        self._tar.write(sample)
         self._in_shard += 1
         if self._in_shard == self.samples_per_shard:
             self._close_shard()
 
-    def _check_layout(self, sample: dict, where: str) -> None:
-        meta = sample["meta"]
-        sem = sample.get("teacher", {}).get("sem")
-        layout = {
-            "views": meta["views"],
-            "height": meta["height"],
-            "width": meta["width"],
-            "sem_dim": None if sem is None else int(sem.shape[1]),
-        }
-        self._layout = self._layout or layout
-        for name, value in layout.items():
-            if value != self._layout[name]:
-                raise SampleError(where, sample["__key__"], name, f"expected {self._layout[name]} as in this set")
-
-    def _tmp_path(self) -> Path:
-        return self.out_dir / (shard_name(self.split, len(self.shards)) + ".tmp")
-
     def _close_shard(self) -> None:
         assert self._tar is not None
-        _tar_add(self._tar, END_MARKER, json.dumps({"samples": self._in_shard}).encode())
-        self._tar.close()
-        name = shard_name(self.split, len(self.shards))
-        os.replace(self._tmp_path(), self.out_dir / name)
-        self.shards.append(name)
+        self._tar.commit()
+        self.shards.append(self._tar.path.name)
         self.shard_samples.append(self._in_shard)
         self._tar, self._in_shard = None, 0
 
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is not None:
             if self._tar is not None:
-                self._tar.close()
-                self._tmp_path().unlink(missing_ok=True)
+                self._tar.abort()
             return
         if self._tar is not None:
             self._close_shard()
@@ -170,17 +219,38 @@ def write_index(out_dir: str | os.PathLike, index: dict[str, Any]) -> None:
 
 
 def read_index(shard_dir: str | os.PathLike) -> dict[str, Any]:
-    """The ``index.json`` of a shard set, checked for the schema version and the entries readers need."""
+    """The ``index.json`` of a shard set, checked for a readable schema version and the entries readers need."""
     path = Path(shard_dir) / INDEX_FILE
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no shard index (an incomplete or missing shard set?)")
-    index = json.loads(path.read_text())
-    if index.get("schema_version") != SCHEMA_VERSION:
-        raise ValueError(f"{path}: schema_version {index.get('schema_version')!r}, this reader needs {SCHEMA_VERSION}")
+    try:
+        index = json.loads(path.read_text())
+    except ValueError as err:
+        raise ValueError(f"{path}: unreadable JSON ({err})") from err
+    if not isinstance(index, dict) or index.get("schema_version") not in READABLE_VERSIONS:
+        version = index.get("schema_version") if isinstance(index, dict) else None
+        raise ValueError(f"{path}: schema_version {version!r}, this reader reads {list(READABLE_VERSIONS)}")
     for name in ("samples", "shards", "classes", "views", "height", "width"):
         if name not in index:
             raise ValueError(f"{path}: missing entry {name!r}")
+    counts = index.get("shard_samples")
+    if counts is not None and (
+        not isinstance(counts, list)
+        or len(counts) != len(index["shards"])
+        or not all(isinstance(n, int) and n >= 0 for n in counts)
+    ):
+        raise ValueError(f"{path}: 'shard_samples' must list one sample count per shard, got {counts!r}")
     return index
+
+
+def update_index(shard_dir: str | os.PathLike, entries: dict[str, Any]) -> dict[str, Any]:
+    """Merge ``entries`` into ``<shard_dir>/index.json`` (e.g. ``sem_dim``, a teacher list, ``schema_version``
+    after :func:`rewrite_shard` rewrote every shard) and write it atomically; returns the new index."""
+    index = {**read_index(shard_dir), **entries}
+    if index["schema_version"] not in READABLE_VERSIONS:
+        raise ValueError(f"update_index: schema_version must be one of {list(READABLE_VERSIONS)}")
+    write_index(shard_dir, index)
+    return read_index(shard_dir)
 
 
 def index_urls(shard_dir: str | os.PathLike) -> list[str]:
@@ -209,6 +279,9 @@ def read_evaluation_index(path: str | os.PathLike) -> dict[str, dict | None]:
 
 
 def _check_evaluation_entry(where: str, key: str, entry: dict | None) -> None:
+    problem = check_key(key)
+    if problem:
+        raise ValueError(f"{where}: entry {key!r}: key {problem}")
     if entry is None:
         return
     ok = isinstance(entry, dict) and all(
@@ -230,6 +303,45 @@ def expand_urls(urls: str | Iterable[str]) -> list[str]:
     return out
 
 
+_WARNED_UNCOUNTED: set[str] = set()
+
+
+def shard_counts(urls: Iterable[str], warn: bool = True) -> dict[str, int]:
+    """Expected sample count of each shard URL whose folder holds an ``index.json`` listing it.
+
+    URLs without one (``pipe:`` commands, remote URLs, loose tars) are left out. A local tar is still
+    checked for its end-of-archive blocks (:func:`tar_ends_cleanly`), which catches any cut; for the
+    others, with ``warn``, a warning says once per process and first URL that a tar cut cleanly between
+    two samples cannot be detected there.
+    """
+    counts: dict[str, int] = {}
+    indexes: dict[Path, dict | None] = {}
+    uncounted = []
+    for url in urls:
+        local = "://" not in url and not url.startswith("pipe:")
+        folder = Path(url).parent
+        if local and folder not in indexes:
+            try:
+                index = read_index(folder) if (folder / INDEX_FILE).is_file() else None
+            except ValueError:
+                index = None
+            indexes[folder] = index
+        index = indexes.get(folder) if local else None
+        name = Path(url).name
+        if index is not None and index.get("shard_samples") is not None and name in index["shards"]:
+            counts[url] = index["shard_samples"][index["shards"].index(name)]
+        elif not local or not Path(url).is_file():
+            uncounted.append(url)
+    if warn and uncounted and uncounted[0] not in _WARNED_UNCOUNTED:
+        _WARNED_UNCOUNTED.add(uncounted[0])
+        log.warning(
+            "%d shard(s) (%s%s) are not local files with an index.json beside them listing their sample counts: "
+            "a tar cut cleanly between two samples cannot be detected there",
+            len(uncounted), uncounted[0], ", ..." if len(uncounted) > 1 else "",
+        )  # fmt: skip
+    return counts
+
+
 class SkipCounter:
     """Counts (and logs) skipped bad samples; shared with DataLoader worker processes."""
 
@@ -246,74 +358,190 @@ class SkipCounter:
         return int(self._value.value)
 
 
-def _split_name(name: str) -> tuple[str, str] | None:
-    """(key, suffix): webdataset's grouping rule, split at the first dot of the basename."""
-    match = re.match(r"^((?:.*/|)[^.]+)[.]([^/]*)$", name)
-    return (match.group(1), match.group(2).lower()) if match else None
+class BadSamples:
+    """What a reader does with a :class:`SampleError`: raise it, or (``skip_bad``) count it in ``counter``
+    and go on. Also a webdataset stage ``handler``: it turns webdataset's errors into SampleErrors first."""
+
+    def __init__(self, skip_bad: bool = False, counter: SkipCounter | None = None) -> None:
+        self.skip_bad, self.counter = skip_bad, counter
+
+    def __call__(self, exn: Exception) -> bool:
+        err = _as_sample_error(exn)
+        if err is None:
+            raise exn
+        if not self.skip_bad:
+            raise err from exn
+        if self.counter is not None:
+            self.counter.add(err)
+        else:
+            log.warning("skipping bad sample: %s", err)
+        return True
 
 
-def _end_marker_count(url: str, data: bytes) -> int:
+def _as_sample_error(exn: Exception) -> SampleError | None:
+    if isinstance(exn, SampleError):
+        return exn
+    if isinstance(exn, DecodingError):  # a decode handler failed on one file: name it
+        cause = exn.__cause__ or exn
+        return SampleError(str(exn.url), str(exn.key), str(exn.k), str(cause))
+    return None
+
+
+def _close_stream(source: dict) -> Exception | None:
+    """Close the stream webdataset opened for a shard; a ``pipe:`` command's exit status is checked here."""
+    stream = source.get("stream")
+    if stream is None:
+        return None
     try:
-        count = json.loads(data)["samples"]
-    except (ValueError, TypeError, KeyError) as err:
-        raise SampleError(url, END_MARKER, "tar", f"unreadable end marker ({err})") from err
-    if not isinstance(count, int):
-        raise SampleError(url, END_MARKER, "tar", f"end marker count must be an integer, got {count!r}")
-    return count
+        stream.close()
+    except Exception as err:  # gopen's Pipe raises IOError for a failed command
+        return err
+    return None
 
 
-def iter_tar_groups(url: str) -> Iterator[dict[str, Any]]:
-    """The raw files of each sample in one shard: ``{"__key__", "__url__", suffix: bytes}``.
+def _local_path(url: str) -> Path | None:
+    if url.startswith("pipe:") or "://" in url:
+        return None
+    path = Path(url[5:] if url.startswith("file:") else url)
+    return path if path.is_file() else None
 
-    Raises :class:`SampleError` (field ``"tar"``) for an unreadable or truncated tar, a missing or
-    inconsistent end marker, or a failing ``pipe:`` command, naming the shard and the sample being read.
+
+def tar_ends_cleanly(path: str | os.PathLike) -> bool:
+    """Whether a tar file ends in the end-of-archive blocks (two zero blocks) every tar writer adds.
+
+    Python's tarfile (and so webdataset) stops silently when a tar is cut at a member boundary or inside
+    a header; this is how a cut inside the last sample of a local shard is caught.
     """
-    current: dict[str, Any] | None = None
-    count, ended, finished = 0, False, False
-    stream = None
+    with open(path, "rb") as f:
+        size = f.seek(0, os.SEEK_END)
+        if size < 1024 or size % 512:
+            return False
+        f.seek(size - 1024)
+        return not any(f.read(1024))
+
+
+def _read_one_shard(url: str, expected: int | None, bad: BadSamples) -> Iterator[dict[str, Any]]:
+    """Raw samples (``{"__key__", "__url__", suffix: bytes}``) of one shard via ``wds.tarfile_to_samples``.
+
+    The last sample is held back until the shard ends: if the tar fails or holds fewer samples than
+    ``expected``, it cannot be proven complete and is dropped with a :class:`SampleError` (field
+    ``"tar"``) naming the shard and that sample, passed to ``bad``.
+    """
+    failures: list[Exception] = []
+
+    def stop(exn: Exception) -> bool:  # any tar/stream error ends this shard
+        failures.append(exn)
+        return False
+
+    source = {"url": url}
+    samples = wds.tarfile_to_samples(handler=stop)(iter([source]))
+    count, held, partial, done = 0, None, None, False
     try:
-        stream = gopen(url, "rb")
-        tar = tarfile.open(fileobj=stream, mode="r|*")
-        for info in tar:
-            if not info.isreg():
-                continue
-            data = tar.extractfile(info).read()
-            tar.members = []
-            if info.name == END_MARKER:
-                ended = _end_marker_count(url, data)
-                continue
-            parts = _split_name(info.name)
-            if parts is None or ended is not False:
-                raise SampleError(url, info.name, "tar", "unexpected member (no key.suffix, or after the end marker)")
-            key, suffix = parts
-            if current is not None and key != current["__key__"]:
-                count += 1
-                yield current
-                current = None
-            current = current or {"__key__": key, "__url__": url}
-            if suffix in current:
-                raise SampleError(url, key, suffix, "duplicate file in tar")
-            current[suffix] = data
-        if current is not None and ended is not False:
-            count += 1
-            yield current
-            current = None
-        finished = True
-    except _TAR_ERRORS as err:
-        key = current["__key__"] if current else "?"
-        raise SampleError(url, key, "tar", f"unreadable or truncated tar ({type(err).__name__}: {err})") from err
+        for sample in samples:
+            if failures:  # webdataset flushes the sample it was reading when the tar failed: incomplete
+                partial = sample
+                break
+            if held is not None:
+                yield held  # complete: the next sample has begun
+            held, count = sample, count + 1
+        done = True
     finally:
-        if stream is not None:
-            try:
-                stream.close()
-            except _TAR_ERRORS as err:
-                if finished:
-                    raise SampleError(url, "?", "tar", f"reading the shard failed ({err})") from err
-    if ended is False:
-        key = current["__key__"] if current else f"(after {count} samples)"
-        raise SampleError(url, key, "tar", f"truncated tar: no {END_MARKER} marker after {count} complete samples")
-    if ended != count:
-        raise SampleError(url, "?", "tar", f"end marker says {ended} samples, the tar holds {count}")
+        closing = _close_stream(source)
+    if not done:
+        return
+    if closing is not None:
+        failures.append(closing)
+    if partial is not None and held is not None:
+        yield held
+        held = None
+    problem = None
+    if failures:
+        err = failures[0]
+        problem = f"unreadable or truncated tar ({type(err).__name__}: {err.args[0] if err.args else err})"
+    elif expected is not None and count != expected:
+        problem = f"truncated tar: index.json lists {expected} samples, the tar holds {count}"
+        if count > expected:
+            problem = f"index.json lists {expected} samples, the tar holds {count}"
+    elif (path := _local_path(url)) is not None and not tar_ends_cleanly(path):
+        problem = "truncated tar: it lacks the end-of-archive blocks (cut inside its last sample?)"
+    if problem is None:
+        if held is not None:
+            yield held
+        return
+    if held is not None and expected is not None and count > expected and not failures and problem.startswith("index"):
+        yield held  # complete, just more than the index says
+        held = None
+    unproven = partial if partial is not None else held
+    key = unproven["__key__"] if unproven is not None else f"(after {count} samples)"
+    bad(SampleError(url, key, "tar", problem))
+
+
+def read_shards(
+    expected: dict[str, int] | None = None, bad: BadSamples | None = None, max_empty: int | None = None
+) -> Callable[[Iterable[dict]], Iterator[dict]]:
+    """A pipeline stage: shard dicts ``{"url": ...}`` (from ``wds.SimpleShardList`` / ``ResampledShards``) in,
+    raw samples out, one shard at a time through ``wds.tarfile_to_samples`` with a handler.
+
+    Args:
+        expected: per-URL sample counts (:func:`shard_counts`); a shard that holds fewer is truncated.
+        bad: what to do with a truncated or unreadable shard (default: raise :class:`SampleError`).
+        max_empty: stop after this many shards in a row yielded nothing (an endless resampled stream over
+            bad shards would otherwise never end).
+    """
+    expected = expected or {}
+    bad = bad or BadSamples()
+
+    def stage(src: Iterable[dict]) -> Iterator[dict]:
+        empty = 0
+        for shard in src:
+            got = False
+            for sample in _read_one_shard(shard["url"], expected.get(shard["url"]), bad):
+                got = True
+                yield sample
+            empty = 0 if got else empty + 1
+            if max_empty is not None and empty >= max_empty:
+                return
+
+    return stage
+
+
+def _assemble_and_validate(num_classes: int) -> Callable[[dict], dict]:
+    def fn(files: dict) -> dict:
+        where = str(files.get("__url__", "?"))
+        problem = check_key(files.get("__key__"))
+        if problem:
+            raise SampleError(where, str(files.get("__key__")), "__key__", problem)
+        return validate_sample(assemble(files, where), where, num_classes)
+
+    return fn
+
+
+def decode_samples(bad: BadSamples | None = None, num_classes: int = len(CLASSES)) -> list:
+    """Pipeline stages: ``wds.decode`` with this schema's file decoder only (no pickle / torch.load
+    handlers), then a ``wds.map`` assembling and validating each sample dict; errors go to ``bad``."""
+    bad = bad or BadSamples()
+    return [
+        wds.decode(webdataset_decoder, pre=[], post=[], handler=bad),
+        wds.map(_assemble_and_validate(num_classes), handler=bad),
+    ]
+
+
+def sample_pipeline(
+    urls: list[str],
+    skip_bad: bool = False,
+    counter: SkipCounter | None = None,
+    num_classes: int = len(CLASSES),
+    keys: set[str] | None = None,
+    expected: dict[str, int] | None = None,
+) -> wds.DataPipeline:
+    """A ``wds.DataPipeline`` of the decoded, validated samples of ``urls`` in order (see :func:`iter_samples`)."""
+    bad = BadSamples(skip_bad, counter)
+    return wds.DataPipeline(
+        wds.SimpleShardList(urls),
+        read_shards(shard_counts(urls) if expected is None else expected, bad),
+        wds.select(lambda s: s["__key__"] in keys) if keys is not None else None,
+        *decode_samples(bad, num_classes),
+    )
 
 
 def iter_shard(
@@ -322,28 +550,15 @@ def iter_shard(
     counter: SkipCounter | None = None,
     num_classes: int = len(CLASSES),
     keys: set[str] | None = None,
+    expected: int | None = None,
 ) -> Iterator[dict]:
-    """Decoded, validated samples of one shard (see :func:`iter_samples`)."""
-    groups = iter_tar_groups(url)
-    while True:
-        try:
-            files = next(groups)
-            if keys is not None and files["__key__"] not in keys:
-                continue
-            sample = validate_sample(decode(files, url), url, num_classes)
-        except StopIteration:
-            return
-        except SampleError as err:
-            if not skip_bad:
-                raise
-            if counter is not None:
-                counter.add(err)
-            else:
-                log.warning("skipping bad sample: %s", err)
-            if err.field == "tar":
-                return
-            continue
-        yield sample
+    """The decoded, validated sample dicts of one shard (the form ``ShardWriter.write`` takes).
+
+    ``expected`` is its sample count (default: from the ``index.json`` beside it, if any). See
+    :func:`iter_samples` for the other arguments.
+    """
+    counts = shard_counts([url]) if expected is None else {url: expected}
+    return iter(sample_pipeline([url], skip_bad, counter, num_classes, keys, counts))
 
 
 def iter_samples(
@@ -355,25 +570,72 @@ def iter_samples(
 ) -> Iterator[dict]:
     """Decoded, validated samples of every shard in ``urls``, in order.
 
-    Bad samples raise :class:`SampleError`, or with ``skip_bad`` are skipped, counted in ``counter`` and
-    logged (a truncated or unreadable shard counts once and its remaining samples are lost). ``keys``
-    limits decoding to those sample keys.
+    Bad samples raise :class:`SampleError` (naming shard, key and field), or with ``skip_bad`` are
+    skipped, counted in ``counter`` and logged (a truncated or unreadable shard counts once and its
+    remaining samples are lost). ``keys`` limits decoding to those sample keys. Shard counts come from
+    the ``index.json`` beside the shards (see :func:`shard_counts`).
     """
-    for url in expand_urls(urls):
-        yield from iter_shard(url, skip_bad, counter, num_classes, keys)
+    return iter(sample_pipeline(expand_urls(urls), skip_bad, counter, num_classes, keys))
+
+
+def rewrite_shard(
+    src: str | os.PathLike,
+    transform: Callable[[dict], dict],
+    dst: str | os.PathLike | None = None,
+    num_classes: int = len(CLASSES),
+) -> dict[str, Any]:
+    """Rewrite one shard atomically in schema v2, every sample through ``transform``.
+
+    Reads ``src`` completely (validated, truncation checked against its ``index.json``), writes
+    ``transform(sample)`` for each sample, in order, to ``<dst>.tmp`` through ``webdataset.TarWriter``
+    and renames it to ``dst`` (default: ``src`` itself) only when every sample was read and written; a
+    failure leaves ``dst`` as it was. ``transform`` must keep the sample's key (it may add, replace or
+    drop fields) and its result must pass the schema. The index is not touched: record changes with
+    :func:`update_index` (and ``schema_version: 2`` once every shard of a v1 set is rewritten).
+
+    Returns ``{"shard": dst name, "samples": n, "views", "height", "width", "sem_dim"}``.
+    """
+    src, dst = Path(src), Path(dst if dst is not None else src)
+    tar = _AtomicTar(dst)
+    count, layout = 0, None
+    try:
+        for sample in iter_shard(str(src), num_classes=num_classes):
+            out = transform(sample)
+            where = str(dst)
+            if not isinstance(out, dict) or out.get("__key__") != sample["__key__"]:
+                got = out.get("__key__") if isinstance(out, dict) else type(out).__name__
+                raise SampleError(where, sample["__key__"], "__key__", f"transform must keep the key, got {got!r}")
+            validate_sample(out, where, num_classes)
+            layout = _check_layout(layout, out, where)
+            tar.write(out)
+            count += 1
+    except BaseException:
+        tar.abort()
+        raise
+    if count == 0:
+        tar.abort()
+        raise ValueError(f"rewrite_shard: {src} holds no samples")
+    tar.commit()
+    return {"shard": dst.name, "samples": count, **(layout or {})}
 
 
 __all__ = [
+    "BadSamples",
     "ShardWriter",
     "SkipCounter",
+    "decode_samples",
     "expand_urls",
     "index_urls",
     "iter_samples",
     "iter_shard",
-    "iter_tar_groups",
     "read_evaluation_index",
     "read_index",
+    "read_shards",
+    "rewrite_shard",
+    "sample_pipeline",
+    "shard_counts",
     "shard_name",
+    "update_index",
     "write_evaluation_index",
     "write_index",
 ]
