@@ -188,10 +188,14 @@ def _area_weights(lo: float, hi: float, n_out: int, n_in: int) -> np.ndarray:
 
 
 def resize_area(arr: np.ndarray, box: Box, out_hw: tuple[int, int]) -> np.ndarray:
-    """``arr`` [C, H, W] averaged over each output pixel's footprint in ``box`` -> float32 [C, h, w]."""
-    Ay = _area_weights(box[1], box[3], out_hw[0], arr.shape[1])
-    Ax = _area_weights(box[0], box[2], out_hw[1], arr.shape[2])
-    return (Ay @ arr.astype(np.float32)) @ Ax.T
+    """``arr`` [C, H, W] averaged over each output pixel's footprint in ``box`` -> float32 [C, h, w].
+
+    The products run in torch, which keeps to its thread setting (one thread in DataLoader workers);
+    numpy's BLAS starts its own threads and, on a busy machine, ran 10-30x slower here.
+    """
+    Ay = torch.from_numpy(_area_weights(box[1], box[3], out_hw[0], arr.shape[1]))
+    Ax = torch.from_numpy(_area_weights(box[0], box[2], out_hw[1], arr.shape[2]))
+    return (Ay @ torch.from_numpy(arr.astype(np.float32)) @ Ax.T).numpy()
 
 
 def resize_image(rgb: np.ndarray, box: Box, out_hw: tuple[int, int]) -> np.ndarray:
