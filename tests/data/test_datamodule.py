@@ -157,6 +157,34 @@ def test_skipped_count_is_seen_from_worker_processes(tmp_path):
     assert dm.skipped["train"] >= 1
 
 
+@pytest.mark.slow  # a spawned worker imports torch + lightning afresh: ~8 s on a quiet machine, a minute under load
+def test_spawn_started_workers_split_by_the_rank_captured_in_the_main_process(root):
+    """A spawned worker has no process group and no RANK in its environment; the split must still be rank 1's."""
+    from unisplat.data.datamodule import EpochLoader
+    from unisplat.data.views import RandomViewSampler
+
+    urls = [str(root / "train" / f"train-00000{i}.tar") for i in range(4)]
+
+    def keys(**loader_args) -> set[str]:
+        stream = ClipStream(urls, RandomViewSampler(2, 1, 0), 1, (8, 12), rank=1, world_size=2)
+        return set(_keys(EpochLoader(stream, 4, **loader_args)))
+
+    assert os.environ.get("RANK") is None
+    assert keys(num_workers=1, multiprocessing_context="spawn") == keys() == {"train_2", "train_3", "train_6", "train_7"}
+    assert os.environ.get("RANK") is None  # the split left the main process's environment as it was
+
+
+def test_a_worker_that_dies_is_an_error_naming_its_shard(root):
+    """``pipe:kill -9 $PPID`` kills the worker process that opens it: torch's error, plus the shard."""
+    from unisplat.data.datamodule import EpochLoader
+    from unisplat.data.views import RandomViewSampler
+
+    urls = [str(root / "train" / "train-000000.tar"), "pipe:kill -9 $PPID"]
+    stream = ClipStream(urls, RandomViewSampler(2, 1, 0), 1, (8, 12), expected={})
+    with pytest.raises(RuntimeError, match=r"DataLoader worker.*worker 1 \(pid \d+\) was reading pipe:kill"):
+        list(EpochLoader(stream, 4, num_workers=2))
+
+
 def test_lightning_trainer_runs_an_epoch_of_typed_batches(root):
     import lightning as L
 

@@ -23,8 +23,10 @@ from __future__ import annotations
 
 import logging
 import math
+import multiprocessing
 import os
 import random
+import re
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -86,6 +88,31 @@ def split_by_node(rank: int, world_size: int) -> Callable[[Iterable[dict]], Iter
     return stage
 
 
+class ShardProgress:
+    """Which shard each DataLoader worker is reading, in memory shared with the workers, so that a worker
+    that dies (killed, out of memory, a crash in native code) is reported with the shard it was in."""
+
+    def __init__(self, urls: list[str], num_workers: int) -> None:
+        self.urls = list(urls)
+        self._position = {url: i for i, url in enumerate(self.urls)}
+        self._slots = multiprocessing.get_context("spawn").Array("q", [-1] * (2 * max(1, num_workers)), lock=False)
+
+    def reading(self, worker: int, url: str) -> None:
+        """Record (in the worker) that ``worker`` now reads ``url``."""
+        self._slots[2 * worker] = os.getpid()
+        self._slots[2 * worker + 1] = self._position.get(url, -1)
+
+    def describe(self, pids: set[int] | None = None) -> str:
+        """``worker i (pid p) was reading URL`` for the workers with those pids (all if none match)."""
+        rows = []
+        for worker in range(len(self._slots) // 2):
+            pid, shard = self._slots[2 * worker], self._slots[2 * worker + 1]
+            if pid >= 0 and shard >= 0:
+                rows.append((pid, f"worker {worker} (pid {pid}) was reading {self.urls[shard]}"))
+        chosen = [text for pid, text in rows if pids and pid in pids] or [text for _, text in rows]
+        return "; ".join(chosen) or "no worker had opened a shard yet"
+
+
 class ClipStream(IterableDataset):
     """Collated :class:`Batch` es of one split for one rank; see the module docstring for the two modes."""
 
@@ -116,6 +143,11 @@ class ClipStream(IterableDataset):
         self.expected = shard_counts(urls) if expected is None else expected
         self.epoch = 0
         self.index_mode = isinstance(sampler, IndexViewSampler)
+        self.progress: ShardProgress | None = None  # set by EpochLoader when it starts worker processes
+
+    def _on_shard(self, worker: int) -> Callable[[str], None] | None:
+        progress = self.progress
+        return None if progress is None else (lambda url: progress.reading(worker, url))
 
     def _rng(self, worker: int, *extra: object) -> random.Random:
         return random.Random("-".join(map(str, (self.seed, self.epoch, self.rank, worker, *extra))))
@@ -139,7 +171,7 @@ class ClipStream(IterableDataset):
         buffer = self.shuffle_buffer
         pipeline = wds.DataPipeline(
             *self._shards(worker),
-            read_shards(self.expected, bad, max_empty=2 * len(self.urls) + 1),
+            read_shards(self.expected, bad, max_empty=2 * len(self.urls) + 1, on_shard=self._on_shard(worker)),
             wds.shuffle(buffer, initial=buffer, rng=self._rng(worker, "buffer")) if buffer > 1 else None,
             *decode_samples(bad, self.num_classes),
             self._select_views(worker, bad),
@@ -192,7 +224,7 @@ class ClipStream(IterableDataset):
         bad = self._bad()
         pipeline = wds.DataPipeline(
             wds.SimpleShardList(self.urls),
-            read_shards(self.expected, bad),
+            read_shards(self.expected, bad, on_shard=self._on_shard(worker)),
             wds.select(lambda s: s["__key__"] in wanted and s["__key__"] not in seen),
             *decode_samples(bad, self.num_classes),
         )
@@ -230,6 +262,7 @@ class EpochLoader(DataLoader):
     It sets the stream's epoch (``epoch_fn``, else its own iteration count) before each epoch; with
     ``repeat`` the epoch is ``wds.DataPipeline(loader).with_epoch(num_batches)``: the stream restarts if
     it ends early, and an epoch that cannot be filled raises rather than giving one rank fewer batches.
+    A worker process that dies raises torch's RuntimeError extended with the shard it was reading.
     """
 
     def __init__(
@@ -243,6 +276,19 @@ class EpochLoader(DataLoader):
     ) -> None:
         super().__init__(stream, batch_size=None, num_workers=num_workers, persistent_workers=False, **kwargs)
         self.num_batches, self.repeat, self.epoch_fn, self.iterations = num_batches, repeat, epoch_fn, 0
+        if num_workers > 0:
+            stream.progress = ShardProgress(stream.urls, num_workers)
+
+    def _one_pass(self) -> Iterator[Batch]:
+        try:
+            yield from DataLoader.__iter__(self)
+        except RuntimeError as err:
+            progress = self.dataset.progress
+            if progress is None or "DataLoader worker" not in str(err):
+                raise
+            listed = re.search(r"pid(?:\(s\))?\s*([\d,\s]+)", str(err))  # "(pid 12)" or "(pid(s) 12, 13)"
+            pids = {int(p) for p in re.findall(r"\d+", listed.group(1))} if listed else set()
+            raise RuntimeError(f"{err}; {progress.describe(pids)}") from err
 
     def __len__(self) -> int:
         return self.num_batches
@@ -251,10 +297,10 @@ class EpochLoader(DataLoader):
         self.dataset.epoch = self.epoch_fn() if self.epoch_fn is not None else self.iterations
         self.iterations += 1
         if not self.repeat:
-            yield from DataLoader.__iter__(self)
+            yield from self._one_pass()
             return
         produced = 0
-        for batch in wds.DataPipeline(lambda: DataLoader.__iter__(self)).with_epoch(self.num_batches):
+        for batch in wds.DataPipeline(self._one_pass).with_epoch(self.num_batches):
             produced += 1
             yield batch
         if produced < self.num_batches:

@@ -477,7 +477,10 @@ def _read_one_shard(url: str, expected: int | None, bad: BadSamples) -> Iterator
 
 
 def read_shards(
-    expected: dict[str, int] | None = None, bad: BadSamples | None = None, max_empty: int | None = None
+    expected: dict[str, int] | None = None,
+    bad: BadSamples | None = None,
+    max_empty: int | None = None,
+    on_shard: Callable[[str], None] | None = None,
 ) -> Callable[[Iterable[dict]], Iterator[dict]]:
     """A pipeline stage: shard dicts ``{"url": ...}`` (from ``wds.SimpleShardList`` / ``ResampledShards``) in,
     raw samples out, one shard at a time through ``wds.tarfile_to_samples`` with a handler.
@@ -487,6 +490,7 @@ def read_shards(
         bad: what to do with a truncated or unreadable shard (default: raise :class:`SampleError`).
         max_empty: stop after this many shards in a row yielded nothing (an endless resampled stream over
             bad shards would otherwise never end).
+        on_shard: called with each shard's URL before it is opened (e.g. to say which shard a worker reads).
     """
     expected = expected or {}
     bad = bad or BadSamples()
@@ -494,6 +498,8 @@ def read_shards(
     def stage(src: Iterable[dict]) -> Iterator[dict]:
         empty = 0
         for shard in src:
+            if on_shard is not None:
+                on_shard(shard["url"])
             got = False
             for sample in _read_one_shard(shard["url"], expected.get(shard["url"]), bad):
                 got = True
