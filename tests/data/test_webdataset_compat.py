@@ -32,6 +32,7 @@ from unisplat.data.shards import (
     rewrite_shard,
     update_index,
     write_index,
+    write_shard,
 )
 
 
@@ -208,6 +209,20 @@ def test_rewrite_shard_is_atomic_keeps_keys_and_upgrades_v1_to_v2(tmp_path):
     out = tmp_path / "out.tar"  # out of place: the source stays as it is
     rewrite_shard(folder / "train-000000.tar", lambda s: s, dst=out)
     assert [s["__key__"] for s in iter_shard(str(out))] == ["plane_0", "plane_1"]
+
+
+def test_write_shard_is_atomic_and_checks_what_the_writer_checks(tmp_path, caplog):
+    samples = [plane_sample(f"plane_{i}", seed=i) for i in range(3)]
+    path = tmp_path / "train-000000.tar"
+    assert write_shard(path, samples[:2])["samples"] == 2
+    before = path.read_bytes()
+    for bad, match in (([samples[2], samples[2]], "duplicate key"), ([samples[2], plane_sample("o", hw=(8, 24))], "height"),
+                       ([dict(samples[2], cams=samples[2]["cams"][:, :3])], "cams"), ([], "no samples")):  # fmt: skip
+        with pytest.raises((SampleError, ValueError), match=match):
+            write_shard(path, bad)
+        assert path.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == [path.name]
+    with caplog.at_level("WARNING"):
+        assert [s["__key__"] for s in iter_shard(str(path))] == ["plane_0", "plane_1"]
 
 
 @pytest.mark.parametrize("key", ["a.b", "a/b", "..", "a b", "x;rm"])

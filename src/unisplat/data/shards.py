@@ -16,6 +16,8 @@ Writer API (what converters and teachers use; small and stable):
 - ``write_evaluation_index(out_dir, {key: None | {"context": [...], "target": [...], "overlap": ..., "tag": ...}})``
   — write it before the writer's block ends (the index marks a set complete).
 - ``iter_shard(url)`` — the decoded, validated sample dicts of one shard (the form ``write`` takes).
+- ``write_shard(path, samples)`` — one shard written atomically from sample dicts (e.g. a teacher's
+  output for the samples of one input shard, computed in batches).
 - ``rewrite_shard(src, transform, dst=None)`` — one shard rewritten atomically in schema v2, each sample
   through ``transform(sample) -> sample`` (same key, same order; e.g. teacher fields added); then
   ``update_index(shard_dir, {...})`` records what changed (``sem_dim``, teachers, ``schema_version``).
@@ -584,6 +586,39 @@ def iter_samples(
     return iter(sample_pipeline(expand_urls(urls), skip_bad, counter, num_classes, keys))
 
 
+def write_shard(
+    path: str | os.PathLike, samples: Iterable[dict], num_classes: int = len(CLASSES)
+) -> dict[str, Any]:
+    """Write ``samples`` as one schema-v2 shard at ``path``, atomically (``webdataset.TarWriter`` into
+    ``<path>.tmp``, fsync, rename once every sample is written; a failure leaves ``path`` as it was).
+
+    Each sample is validated; keys must be unique and views, resolution and ``sem_dim`` equal across the
+    shard. The shard's ``index.json`` is not touched (see :func:`update_index`, or use
+    :class:`ShardWriter` for a whole set). Returns ``{"shard": name, "samples": n, "views", "height",
+    "width", "sem_dim"}``.
+    """
+    path = Path(path)
+    tar = _AtomicTar(path)
+    count, layout, keys = 0, None, set()
+    try:
+        for sample in samples:
+            where = str(path)
+            validate_sample(sample, where, num_classes)
+            layout = _check_layout(layout, sample, where)
+            if sample["__key__"] in keys:
+                raise SampleError(where, sample["__key__"], "__key__", "duplicate key in this shard")
+            keys.add(sample["__key__"])
+            tar.write(sample)
+            count += 1
+        if count == 0:
+            raise ValueError(f"write_shard: no samples for {path}")
+    except BaseException:
+        tar.abort()
+        raise
+    tar.commit()
+    return {"shard": path.name, "samples": count, **(layout or {})}
+
+
 def rewrite_shard(
     src: str | os.PathLike,
     transform: Callable[[dict], dict],
@@ -592,37 +627,24 @@ def rewrite_shard(
 ) -> dict[str, Any]:
     """Rewrite one shard atomically in schema v2, every sample through ``transform``.
 
-    Reads ``src`` completely (validated, truncation checked against its ``index.json``), writes
-    ``transform(sample)`` for each sample, in order, to ``<dst>.tmp`` through ``webdataset.TarWriter``
-    and renames it to ``dst`` (default: ``src`` itself) only when every sample was read and written; a
-    failure leaves ``dst`` as it was. ``transform`` must keep the sample's key (it may add, replace or
-    drop fields) and its result must pass the schema. The index is not touched: record changes with
-    :func:`update_index` (and ``schema_version: 2`` once every shard of a v1 set is rewritten).
-
-    Returns ``{"shard": dst name, "samples": n, "views", "height", "width", "sem_dim"}``.
+    Reads ``src`` completely (validated, truncation checked against its ``index.json``) and writes
+    ``transform(sample)`` for each sample, in order, with :func:`write_shard` to ``dst`` (default:
+    ``src`` itself); ``dst`` changes only when every sample was read and written. ``transform`` must
+    keep the sample's key (it may add, replace or drop fields) and its result must pass the schema.
+    The index is not touched: record changes with :func:`update_index` (and ``schema_version: 2`` once
+    every shard of a v1 set is rewritten). Returns what :func:`write_shard` returns.
     """
-    src, dst = Path(src), Path(dst if dst is not None else src)
-    tar = _AtomicTar(dst)
-    count, layout = 0, None
-    try:
+    src = Path(src)
+
+    def transformed() -> Iterator[dict]:
         for sample in iter_shard(str(src), num_classes=num_classes):
             out = transform(sample)
-            where = str(dst)
             if not isinstance(out, dict) or out.get("__key__") != sample["__key__"]:
                 got = out.get("__key__") if isinstance(out, dict) else type(out).__name__
-                raise SampleError(where, sample["__key__"], "__key__", f"transform must keep the key, got {got!r}")
-            validate_sample(out, where, num_classes)
-            layout = _check_layout(layout, out, where)
-            tar.write(out)
-            count += 1
-    except BaseException:
-        tar.abort()
-        raise
-    if count == 0:
-        tar.abort()
-        raise ValueError(f"rewrite_shard: {src} holds no samples")
-    tar.commit()
-    return {"shard": dst.name, "samples": count, **(layout or {})}
+                raise SampleError(str(src), sample["__key__"], "__key__", f"transform must keep the key, got {got!r}")
+            yield out
+
+    return write_shard(dst if dst is not None else src, transformed(), num_classes)
 
 
 __all__ = [
@@ -643,5 +665,6 @@ __all__ = [
     "shard_name",
     "update_index",
     "write_evaluation_index",
+    "write_shard",
     "write_index",
 ]
