@@ -12,19 +12,17 @@ fields}}); with a separate ``OUT`` the set is therefore incomplete (no index) un
 
 from __future__ import annotations
 
-import io
 import json
 import logging
 import os
-import tarfile
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from unisplat.data.schema import SampleError, encode, validate_sample
-from unisplat.data.shards import END_MARKER, EVALUATION_INDEX_FILE, INDEX_FILE, iter_shard, read_index, write_index
+from unisplat.data.schema import CLASSES, SCHEMA_VERSION, SampleError, validate_sample
+from unisplat.data.shards import EVALUATION_INDEX_FILE, INDEX_FILE, iter_shard, read_index, write_index, write_shard
 from unisplat.data.teachers.base import Provenance, Teacher, index_record, merge_teacher_fields, parse_provenance
 from unisplat.files import write_text_atomic
 
@@ -38,28 +36,10 @@ def clip_images(sample: dict) -> torch.Tensor:
     return torch.from_numpy(sample["rgb"]).permute(0, 3, 1, 2).float() / 255.0
 
 
-def _tar_add(tar: tarfile.TarFile, name: str, data: bytes) -> None:
-    info = tarfile.TarInfo(name)
-    info.size, info.mtime, info.mode = len(data), 0, 0o644  # fixed metadata: identical bytes per run
-    tar.addfile(info, io.BytesIO(data))
-
-
-def write_shard_atomic(path: Path, samples: Sequence[dict]) -> None:
-    """Write validated ``samples`` as one shard tar at ``path`` (temp file, fsync, rename)."""
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        with open(tmp, "wb") as f:
-            with tarfile.open(fileobj=f, mode="w", format=tarfile.USTAR_FORMAT) as tar:
-                for sample in samples:
-                    for suffix, data in encode(sample).items():
-                        _tar_add(tar, f"{sample['__key__']}.{suffix}", data)
-                _tar_add(tar, END_MARKER, json.dumps({"samples": len(samples)}).encode())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+def write_shard_atomic(path: Path, samples: Sequence[dict], num_classes: int = len(CLASSES)) -> None:
+    """Write validated ``samples`` as one shard tar at ``path`` (``unisplat.data.shards.write_shard``:
+    webdataset's TarWriter, temp file, fsync, rename; deterministic bytes)."""
+    write_shard(path, samples, num_classes)
 
 
 def iter_batches(samples: Iterator[dict], size: int) -> Iterator[list[dict]]:
@@ -169,12 +149,13 @@ def teach_set(
         if counts.get(name) is not None and len(samples) != counts[name]:
             raise SampleError(str(src), "?", "tar", f"index.json lists {counts[name]} samples, the shard holds "
                                                     f"{len(samples)}")
-        write_shard_atomic(dst, samples)
+        write_shard_atomic(dst, samples, num_classes)
         _note_kept(state, samples, teacher.groups, str(dst))
         state["done"].append(name)
         write_text_atomic(out_dir / STATE_FILE, json.dumps(state, indent=1))
     bar.close()
-    new_index = {**index, "teachers": _teachers_entry(state, record)}
+    # every shard is rewritten by write_shard, in the current schema: a v1 set comes out as v2
+    new_index = {**index, "teachers": _teachers_entry(state, record), "schema_version": SCHEMA_VERSION}
     if state["sem_dim"] is not None or "semantics" in record:
         new_index["sem_dim"] = state["sem_dim"]
     if not in_place and (in_dir / EVALUATION_INDEX_FILE).is_file():
