@@ -15,7 +15,9 @@ shard writer of the code under test, then times, on one thread and in one proces
 ``--baseline-src`` names another checkout's ``src`` folder (e.g. ``git archive main src | tar -x -C /tmp/old``):
 the same measurements run there in a subprocess, alternating with the current code for ``--rounds``
 rounds, so both are measured in the same machine state; the table gives medians and the ratio
-current / baseline. Load average is printed before and after (the machine is shared).
+current / baseline, per second of wall time and per second of this process's CPU time (all its
+threads; less sensitive to other processes on a shared machine). Load average is printed before and
+after.
 """
 
 from __future__ import annotations
@@ -29,6 +31,9 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+
+MEASURES = ("read", "read+collate", "read (CPU s)", "read+collate (CPU s)")
 
 
 def _measure(res: int, scenes: int, repeats: int) -> dict[str, float]:
@@ -49,16 +54,18 @@ def _measure(res: int, scenes: int, repeats: int) -> dict[str, float]:
             root=str(root), batch_size=batch, num_workers=0, resampled=False, shardshuffle=False,
             shuffle_buffer=0, batches_per_epoch=scenes // batch, seed=0,
         )  # fmt: skip
-        read, collate = [], []
+        rates: dict[str, list[float]] = {name: [] for name in MEASURES}
         for _ in range(repeats):
-            start = time.perf_counter()
+            wall, cpu = time.perf_counter(), time.process_time()
             n = sum(1 for _ in iter_samples(urls))
-            read.append(n / (time.perf_counter() - start))
+            rates["read"].append(n / (time.perf_counter() - wall))
+            rates["read (CPU s)"].append(n / (time.process_time() - cpu))
             loader = dm.train_dataloader()
-            start = time.perf_counter()
+            wall, cpu = time.perf_counter(), time.process_time()
             n = sum(int(b.images.shape[0]) for b in loader)
-            collate.append(n / (time.perf_counter() - start))
-    return {"read": statistics.median(read), "read+collate": statistics.median(collate)}
+            rates["read+collate"].append(n / (time.perf_counter() - wall))
+            rates["read+collate (CPU s)"].append(n / (time.process_time() - cpu))
+    return {name: statistics.median(values) for name, values in rates.items()}
 
 
 def _run_baseline(src: str, res: int, scenes: int, repeats: int) -> dict[str, float]:
@@ -97,7 +104,7 @@ def main() -> None:
     print("\n| res | measure | baseline samples/s | current samples/s | current / baseline |")
     print("|---|---|---|---|---|")
     for res, by in results.items():
-        for metric in ("read", "read+collate"):
+        for metric in MEASURES:
             cur = statistics.median(by[f"current {metric}"])
             base = by.get(f"baseline {metric}")
             base_s = f"{statistics.median(base):.1f}" if base else "-"
