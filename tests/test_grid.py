@@ -84,7 +84,8 @@ def test_grid_of_the_real_tiny_config_owns_its_cells_evaluates_them_and_resumes(
         assert record["error"] is None and Path(record["checkpoint"]).is_relative_to(run)
         assert not (tmp_path / "runs" / "pretrain_tiny").exists()  # nothing in the base logger's folder
         assert isinstance(result_value(record["results"], "target.nvs.psnr"), float)
-        (resolved,) = run.rglob("config.yaml")
+        # the fit's resolved config (the evaluation under run/eval saves its own)
+        (resolved,) = [p for p in run.rglob("config.yaml") if p.relative_to(run).parts[0] != "eval"]
         differs = {k for k, v in _flat(yaml.safe_load(resolved.read_text())).items() if _flat(base).get(k) != v}
         assert differs - grid_keys <= _keys(cell), f"{cell.stem}: {sorted(differs - grid_keys - _keys(cell))}"
         row = next(line for line in table.splitlines() if line.startswith(f"| {cell.stem} | ok |"))

@@ -171,8 +171,8 @@ def test_tiny_pretraining_runs_on_a_converted_set_with_only_data_and_teacher_swi
     config = Path(__file__).parents[3] / "configs" / "pretrain" / "tiny.yaml"
     cli = make_cli([
         "fit", "--config", str(config), "--data.init_args.root", str(tmp_path / "data"),
-        "--data.init_args.synthetic", "null", f"{objective}.use_sem", "false", f"{objective}.use_pose", "false",
-        f"{objective}.use_point", "false", f"{objective}.use_imp", "false",
+        "--data.init_args.synthetic", "null", f"{objective}.lambda_sem", "0", f"{objective}.lambda_geo", "0",
+        f"{objective}.lambda_imp", "0",
         "--trainer.max_steps", "2", "--trainer.limit_val_batches", "1", "--trainer.default_root_dir", str(tmp_path / "runs"),
         "--trainer.logger.init_args.save_dir", str(tmp_path / "runs"), "--trainer.callbacks", "[]",
     ])  # fmt: skip
