@@ -11,7 +11,8 @@ from typing import Sequence
 
 FORMAT_HELP = (
     "transforms (instant-ngp / nerfstudio transforms.json), colmap (sparse model + images), "
-    "embodiedscan (its data root: info pkl, posed images, occupancy, grounding json)"
+    "embodiedscan (its data root: info pkl, posed images, occupancy, grounding json), "
+    "chunks (a pixelSplat stage folder of .torch chunks; NoPoSplat's evaluation_index*.json in it for val/test)"
 )
 
 

@@ -7,6 +7,7 @@ It returns a :class:`ViewData` or, for a frame that cannot be used, a :class:`Fr
 
 from __future__ import annotations
 
+import io
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -151,10 +152,10 @@ def process_frame(
     bad_pose = pose_problem(frame.w2c)
     if bad_pose is not None:
         return _skip(frame, *bad_pose)
-    if not frame.image.is_file():
+    if frame.encoded is None and not frame.image.is_file():
         return _skip(frame, MISSING_IMAGE, f"{frame.image}: no such file")
     try:
-        rgb, composited = read_image(frame.image, background)
+        rgb, composited = read_image(frame.image if frame.encoded is None else io.BytesIO(frame.encoded()), background)
     except (OSError, ValueError, UnidentifiedImageError, SyntaxError) as err:
         return _skip(frame, UNREADABLE_IMAGE, f"{frame.image}: {err}")
     hw = rgb.shape[:2]

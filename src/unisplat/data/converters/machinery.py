@@ -8,7 +8,8 @@ a format that picks its own clip frames also takes ``views``, and may set ``CLAS
 - frames are read and cropped/resized in order (worker threads with ``workers > 1``); bad ones are
   skipped and counted by reason;
 - the usable frames are cut into clips (``clips.window_starts``); evaluation splits get
-  ``evaluation_index.json`` entries (``clips.evaluation_entry``);
+  ``evaluation_index.json`` entries (``clips.evaluation_entry``), or the scene's own ``Scene.evaluation``
+  entry when the source gives one (a scene that does is exactly one clip);
 - each scene is written as its own shard set in ``<out>/<split>/.scenes/<scene>/`` by the project's
   ``ShardWriter``; its finished tars move to ``<out>/<split>/<scene>-<split>-%06d.tar`` and an atomic
   ``scene_report.json`` closes it; a rerun with the same options skips scenes whose report and shards are
@@ -50,6 +51,7 @@ FORMATS = {
     "transforms": "unisplat.data.converters.transforms",
     "colmap": "unisplat.data.converters.colmap",
     "embodiedscan": "unisplat.data.converters.embodiedscan",
+    "chunks": "unisplat.data.converters.chunks",
 }
 EVALUATION_SPLITS = ("val", "test")
 REPORT_FILE = "convert_report.json"
@@ -227,7 +229,10 @@ class _SceneJob:
                     writer.__enter__()
                 writer.write(_sample(self.scene, key, clip))
                 self.used.update(v.id for v in clip)
-                if opts.split in EVALUATION_SPLITS:
+                if opts.split in EVALUATION_SPLITS and self.scene.evaluation is not None:
+                    entries[key] = dict(self.scene.evaluation)  # the source's own entry, positions in this clip
+                    sources["source_index"] += 1
+                elif opts.split in EVALUATION_SPLITS:
                     entries[key], source = evaluation_entry(clip, opts.n_context)
                     sources[source] += 1
                 clips += 1
@@ -317,7 +322,7 @@ def _finish_split(
         report["evaluation"] = {
             "entries": len(entries), "null": sum(1 for e in entries.values() if e is None),
             "overlap_sources": dict(sources),
-            "tags": dict(Counter(e["tag"] for e in entries.values() if e is not None)),
+            "tags": dict(Counter(e["tag"] for e in entries.values() if e is not None and "tag" in e)),
         }
     write_text_atomic(split_dir / REPORT_FILE, json.dumps(report, indent=1, sort_keys=True))
     if not shards:

@@ -14,6 +14,7 @@ import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -76,6 +77,8 @@ class Frame:
         depth: path of a depth image (camera-z), or None.
         depth_scale: metres per stored depth unit; None = the file type's default (see frames.read_depth).
         observed: ids of the sparse 3-D points this frame observes (COLMAP tracks), for the covisibility overlap.
+        encoded: for a source that keeps its images encoded inside another file (pixelSplat chunks), a function
+            returning the frame's JPEG/PNG bytes; ``image`` then only names the frame in messages.
     """
 
     id: str
@@ -87,6 +90,7 @@ class Frame:
     depth: Path | None = None
     depth_scale: float | None = None
     observed: frozenset[int] | None = None
+    encoded: Callable[[], bytes] | None = None
 
 
 @dataclass(frozen=True)
@@ -112,6 +116,9 @@ class Scene:
         fields: extra sample fields every clip of the scene carries (e.g. ``boxes``, ``occ``, ``refer``).
         meta: entries merged into every clip's ``meta`` json.
         counts: what the format dropped or refused, by reason, summed into the report's ``format_counts``.
+        evaluation: the evaluation entry the source itself gives this scene (NoPoSplat's index), with context and
+            target as positions in ``frames``: the scene is then one clip of exactly its frames, and on an
+            evaluation split this entry (kept as given) replaces the measured one.
     """
 
     name: str
@@ -123,6 +130,7 @@ class Scene:
     fields: dict = field(default_factory=dict)
     meta: dict = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
+    evaluation: dict | None = None
 
 
 def natural_key(text: str) -> list:
