@@ -4,6 +4,7 @@ resumes, and prints the evaluation results."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -11,7 +12,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from unisplat.grid import last_logged_metrics, logger_dir_args, main, result_value, summary_table
+from unisplat.grid import last_logged_metrics, logger_dir_args, main, mean_std, result_value, summary_table
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 TINY = CONFIGS / "pretrain" / "tiny.yaml"
@@ -26,8 +27,8 @@ def test_last_logged_metrics_and_table(tmp_path):
     records = [{"name": "a", "returncode": 0, "metrics": metrics, "results": results, "error": None},
                {"name": "b", "returncode": 0, "metrics": {}, "error": "fit left no checkpoint under b"}]
     table = summary_table(records, ["val/psnr", "train/loss/total"], ["target.nvs.psnr", "pose.C_final.overall.auc.0"])
-    assert "| a | ok | 14 | 1.5 | 17.25 | 0.5 |" in table
-    assert "| b | failed: fit left no checkpoint under b | – | – | – | – |" in table
+    assert "| a | ok | 1/1 | ?/? | 14 | 1.5 | 17.25 | 0.5 |" in table
+    assert "| b | failed: fit left no checkpoint under b | 0/1 | – | – | – | – | – |" in table
     assert result_value(results, "target.nvs.ssim") is None
 
 
@@ -105,3 +106,74 @@ def test_a_cell_without_checkpoint_is_an_error_not_done(tmp_path, monkeypatch):
               "--data.init_args.synthetic={scenes_per_split: {train: 2, val: 1}}"])
     assert not (tmp_path / "grid" / "no_ckpt" / "done.json").exists()
     assert "no checkpoint" in (tmp_path / "grid" / "grid.md").read_text()
+
+
+def test_seeds_are_summarised_as_mean_and_std_and_a_time_cap_is_flagged():
+    """Known per-seed results: the row is mean ± sample std over the successful seeds, a failed seed is counted
+    and named, and a seed that stopped before max_steps marks its cell time-capped."""
+    def rec(name, seed, psnr, loss, step=10, error=None):
+        return {"name": name, "seed": seed, "returncode": 0, "error": error, "metrics": {"train/loss/total": loss},
+                "results": {"target": {"nvs": {"psnr": psnr}}}, "global_step": step, "max_steps": 10,
+                "time_capped": step < 10}
+    records = [rec("a", 0, 12.0, 1.0), rec("a", 1, 14.0, 2.0), rec("a", 2, 16.0, 3.0),
+               rec("b", 0, 10.0, 1.0), rec("b", 1, 11.0, 1.0, step=7), rec("b", 2, 99.0, 9.0, error="boom")]
+    table = summary_table(records, ["train/loss/total"], ["target.nvs.psnr"])
+    assert "| a | ok | 3/3 | 10/10 | 2 ± 1 | 14 ± 2 |" in table  # std of (12, 14, 16) with n - 1 is 2
+    assert "| b | failed (seed 2): boom | 2/3 | 7/10, 10/10 time-capped (seed 1) | 1 ± 0 | 10.5 ± 0.71 |" in table
+    assert mean_std([]) == "–" and mean_std([3.0]) == "3" and mean_std([1.0, float("nan")]) == "1"
+
+
+def test_seeded_runs_have_their_own_directories_resume_per_seed_and_read_the_steps_they_ran(tmp_path, monkeypatch):
+    """The fit subprocess stubbed by one that leaves what a Lightning fit leaves (config.yaml with max_steps,
+    metrics.csv, a checkpoint with global_step; seed 1 stops early): the grid reads those files."""
+    import torch
+
+    calls = []
+
+    def fake_fit(cmd, stdout=None, stderr=None):
+        calls.append(cmd)
+        run = Path(next(a.split("=", 1)[1] for a in cmd if a.startswith("--trainer.default_root_dir=")))
+        seed = int(next(a.split("=", 1)[1] for a in cmd if a.startswith("--seed_everything=")))
+        (run / "version_0" / "checkpoints").mkdir(parents=True)
+        (run / "version_0" / "config.yaml").write_text(f"seed_everything: {seed}\ntrainer:\n  max_steps: 4\n")
+        (run / "version_0" / "metrics.csv").write_text(f"epoch,step,train/loss/total\n0,1,{seed + 1.0}\n")
+        torch.save({"global_step": 4 - seed}, run / "version_0" / "checkpoints" / "last.ckpt")
+        return subprocess.CompletedProcess(cmd, 0)
+
+    monkeypatch.setattr("unisplat.grid.subprocess.run", fake_fit)
+    cell = tmp_path / "cell.yaml"
+    cell.write_text("trainer:\n  max_steps: 4\n")
+    args = ["--base", str(TINY), str(cell), "--out", str(tmp_path / "grid"), "--seeds", "2", "--metrics", "train/loss/total"]
+    main(args)
+    assert [c[-1] for c in calls] == ["--seed_everything=0", "--seed_everything=1"]
+    records = json.loads((tmp_path / "grid" / "grid.json").read_text())
+    assert [(r["seed"], r["global_step"], r["max_steps"], r["time_capped"]) for r in records] == [(0, 4, 4, False), (1, 3, 4, True)]
+    assert all(Path(r["checkpoint"]).is_relative_to(tmp_path / "grid" / "cell" / f"seed_{r['seed']}") for r in records)
+    assert "| cell | ok | 2/2 | 3/4, 4/4 time-capped (seed 1) | 1.5 ± 0.71 |" in (tmp_path / "grid" / "grid.md").read_text()
+    (tmp_path / "grid" / "cell" / "seed_1" / "done.json").unlink()
+    shutil.rmtree(tmp_path / "grid" / "cell" / "seed_1" / "version_0")
+    main(args)  # resumes per (cell, seed): only seed 1 runs again
+    assert [c[-1] for c in calls[2:]] == ["--seed_everything=1"]
+
+
+@pytest.mark.slow
+def test_seeded_cells_run_into_their_own_directories_and_a_time_cap_is_recorded(tmp_path, monkeypatch):
+    """The real CLI on the tiny config, 2 seeds of one cell: one run directory per seed with its
+    --seed_everything, resumable per seed, and max_time=0 stopping the fit at step 1 of 2 is flagged."""
+    monkeypatch.chdir(tmp_path)
+    cell = CONFIGS / "ablations" / "table5" / "wo_sem.yaml"
+    args = ["--base", str(TINY), str(cell), "--out", "grid", "--seeds", "2", "--trainer.max_steps=2",
+            "--trainer.max_time=00:00:00:00", "--trainer.limit_val_batches=0",
+            "--data.init_args.synthetic={scenes_per_split: {train: 2, val: 1}}"]
+    main(args)
+    for seed in (0, 1):
+        record = json.loads((tmp_path / "grid" / "wo_sem" / f"seed_{seed}" / "done.json").read_text())
+        assert record["seed"] == seed and f"--seed_everything={seed}" in record["command"]
+        assert (record["global_step"], record["max_steps"], record["time_capped"]) == (1, 2, True)
+    table = (tmp_path / "grid" / "grid.md").read_text()
+    assert "| wo_sem | ok | 2/2 | 1/2 time-capped (seed 0, 1) |" in table
+    stamp = (tmp_path / "grid" / "wo_sem" / "seed_1" / "done.json").stat().st_mtime
+    (tmp_path / "grid" / "wo_sem" / "seed_0" / "done.json").unlink()
+    main(args)  # only the seed without done.json runs again
+    assert (tmp_path / "grid" / "wo_sem" / "seed_1" / "done.json").stat().st_mtime == stamp
+    assert (tmp_path / "grid" / "wo_sem" / "seed_0" / "done.json").is_file()

@@ -7,6 +7,11 @@ logged metrics and the saved ``config.yaml`` of a cell are its own. A cell is do
 fit succeeded, left a checkpoint inside its directory and (with ``--eval-config``) its evaluation wrote
 ``results.json``; anything less is an error that a rerun repairs. Runs go one after another in subprocesses
 (a crash in one run is recorded and the grid goes on).
+
+With ``--seeds N`` (N > 1) every cell runs N times, ``--seed_everything=k`` for k = 0..N-1, each into
+``OUT/<name>/seed_<k>`` (resumable per cell and seed), and the table shows mean ± std over the seeds that
+succeeded. Cells are compared at equal steps: a run whose fit stopped before ``trainer.max_steps`` (the
+``max_time`` cap) is flagged ``time-capped`` in its record and in the table.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import csv
 import importlib
 import inspect
 import json
+import math
 import subprocess
 import sys
 import time
@@ -48,6 +54,28 @@ def find_checkpoint(run_dir: Path) -> Path | None:
     ckpts = sorted(run_dir.rglob("*.ckpt"), key=lambda p: p.stat().st_mtime)
     last = [p for p in ckpts if p.name == "last.ckpt"]
     return (last or ckpts or [None])[-1]
+
+
+def step_budget(run_dir: Path, ckpt: Path | None) -> dict[str, Any]:
+    """The steps a fit ran (the checkpoint's ``global_step``) against its resolved ``trainer.max_steps``.
+
+    ``time_capped`` is True when the fit stopped before ``max_steps`` (the ``max_time`` cap, or any other early
+    stop), None when either number is unknown (no checkpoint, or ``max_steps`` unset / -1).
+    """
+    import torch  # late: `unisplat grid --help` stays quick
+
+    fit_configs = [p for p in run_dir.rglob("config.yaml") if "eval" not in p.relative_to(run_dir).parts]
+    max_steps = None
+    if fit_configs:
+        trainer = (yaml.safe_load(max(fit_configs, key=lambda p: p.stat().st_mtime).read_text()) or {}).get("trainer") or {}
+        if isinstance(trainer.get("max_steps"), int) and trainer["max_steps"] > 0:
+            max_steps = trainer["max_steps"]
+    global_step = None
+    if ckpt is not None:
+        state = torch.load(ckpt, map_location="cpu", weights_only=True, mmap=True)
+        global_step = int(state["global_step"]) if "global_step" in state else None
+    capped = None if global_step is None or max_steps is None else global_step < max_steps
+    return {"global_step": global_step, "max_steps": max_steps, "time_capped": capped}
 
 
 def merged_config(paths: Sequence[str]) -> dict[str, Any]:
@@ -102,9 +130,11 @@ def run_one(
     extra: list[str],
     eval_config: str | None,
     eval_extra: Sequence[str] = (),
+    seed: int | None = None,
 ) -> dict:
-    """Fit (and evaluate) one grid cell; returns its record (``done.json`` only when everything succeeded)."""
-    run_dir = (out / name).resolve()
+    """Fit (and evaluate) one grid cell (with ``seed``: its run of that seed, in ``OUT/<name>/seed_<seed>``);
+    returns its record (``done.json`` only when everything succeeded)."""
+    run_dir = (out / name if seed is None else out / name / f"seed_{seed}").resolve()
     done = run_dir / "done.json"
     if done.is_file():
         return json.loads(done.read_text())
@@ -114,14 +144,17 @@ def run_one(
     for cfg in configs:
         cmd += ["--config", cfg]
     cmd += [f"--trainer.default_root_dir={run_dir}", *logger_dir_args(configs, run_dir), *extra]
+    if seed is not None:
+        cmd.append(f"--seed_everything={seed}")
     start = time.perf_counter()
     with (run_dir / "fit.log").open("w") as log:
         rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT).returncode
-    record: dict = {"name": name, "override": str(override), "returncode": rc,
+    record: dict = {"name": name, "seed": seed, "override": str(override), "returncode": rc,
                     "fit_seconds": round(time.perf_counter() - start, 1), "command": cmd}  # fmt: skip
     record["metrics"] = last_logged_metrics(run_dir)
     ckpt = find_checkpoint(run_dir)
     record["checkpoint"] = str(ckpt) if ckpt else None
+    record.update(step_budget(run_dir, ckpt))
     record["error"] = None
     if rc != 0:
         record["error"] = f"fit failed with return code {rc} (see {run_dir / 'fit.log'})"
@@ -164,17 +197,48 @@ def result_value(results: Any, key: str) -> Any:
     return node
 
 
+def mean_std(values: Sequence[float]) -> str:
+    """``mean ± std`` (sample std, n - 1) of the values; the value alone for one; ``–`` for none."""
+    values = [v for v in values if isinstance(v, (int, float)) and v == v]
+    if not values:
+        return "–"
+    mean = sum(values) / len(values)
+    if len(values) == 1:
+        return f"{mean:.4g}"
+    std = math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1))
+    return f"{mean:.4g} ± {std:.2g}"
+
+
+def _ok(r: dict) -> bool:
+    return r.get("error") is None and r["returncode"] == 0
+
+
 def summary_table(records: list[dict], keys: Sequence[str], eval_keys: Sequence[str] = ()) -> str:
-    """Markdown table: one row per run, the chosen logged metrics and evaluation results as columns."""
-    head = "| run | status | " + " | ".join([*keys, *eval_keys]) + " |"
-    lines = [head, "|" + "---|" * (len(keys) + len(eval_keys) + 2)]
+    """Markdown table: one row per cell (its seeds' records grouped by name), the chosen logged metrics and
+    evaluation results as columns, mean ± std over the cell's successful seeds, the seed count and the steps
+    run (``time-capped`` when a seed stopped before ``max_steps``)."""
+    head = "| run | status | seeds | steps | " + " | ".join([*keys, *eval_keys]) + " |"
+    lines = [head, "|" + "---|" * (len(keys) + len(eval_keys) + 4)]
+    cells: dict[str, list[dict]] = {}
     for r in records:
-        status = "ok" if r.get("error") is None and r["returncode"] == 0 else f"failed: {r.get('error') or r['returncode']}"
-        cells = [f"{r['metrics'][k]:.4g}" if k in r["metrics"] else "–" for k in keys]
-        for k in eval_keys:
-            value = result_value(r.get("results"), k)
-            cells.append(f"{value:.4g}" if isinstance(value, (int, float)) and value == value else "–")
-        lines.append(f"| {r['name']} | {status} | " + " | ".join(cells) + " |")
+        cells.setdefault(r["name"], []).append(r)
+    for name, runs in cells.items():
+        ok = [r for r in runs if _ok(r)]
+        failed = [r for r in runs if not _ok(r)]
+        status = "ok" if not failed else "; ".join(
+            ("failed" if r.get("seed") is None else f"failed (seed {r['seed']})") + f": {r.get('error') or r['returncode']}"
+            for r in failed
+        )
+        steps = sorted({(r.get("global_step"), r.get("max_steps")) for r in ok},
+                       key=lambda gm: tuple(-1 if v is None else v for v in gm))
+        step_text = ", ".join(f"{'?' if g is None else g}/{'?' if m is None else m}" for g, m in steps) or "–"
+        capped = [r for r in ok if r.get("time_capped")]
+        if capped:
+            seeds = ", ".join(str(r.get("seed")) for r in capped if r.get("seed") is not None)
+            step_text += f" time-capped{f' (seed {seeds})' if seeds else ''}"
+        values = [mean_std([r["metrics"].get(k) for r in ok]) for k in keys]
+        values += [mean_std([result_value(r.get("results"), k) for r in ok]) for k in eval_keys]
+        lines.append(f"| {name} | {status} | {len(ok)}/{len(runs)} | {step_text} | " + " | ".join(values) + " |")
     return "\n".join(lines)
 
 
@@ -190,6 +254,9 @@ def main(argv: Sequence[str] | None = None) -> None:
                         help="results.json entries (dotted keys) shown in the summary table after an evaluation")
     parser.add_argument("--eval-arg", action="append", default=[],
                         help="an extra argument of every evaluation (repeatable), e.g. a smaller test split")
+    parser.add_argument("--seeds", type=int, default=1,
+                        help="runs per cell (default 1: the config's seed, in OUT/<cell>); N > 1 runs "
+                             "--seed_everything=0..N-1 into OUT/<cell>/seed_<k> and the table shows mean ± std")
     parser.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     args, extra = parser.parse_known_args(argv)
     out = Path(args.out)
@@ -199,24 +266,33 @@ def main(argv: Sequence[str] | None = None) -> None:
     missing = [p for p in [*args.base, *args.overrides] if not Path(p).is_file()]
     if missing:
         raise SystemExit(f"unisplat grid: config file(s) not found: {missing}")
+    if args.seeds < 1:
+        raise SystemExit(f"unisplat grid: --seeds must be at least 1, got {args.seeds}")
+    seeds: list[int | None] = [None] if args.seeds == 1 else list(range(args.seeds))
     if args.dry_run:
         for name, ov in zip(names, args.overrides):
             configs = [*args.base, ov]
-            where = [f"--trainer.default_root_dir={out / name}", *logger_dir_args(configs, out / name)]
-            print("unisplat fit " + " ".join(f"--config {c}" for c in configs) + " " + " ".join([*where, *extra]))
+            for seed in seeds:
+                run_dir = out / name if seed is None else out / name / f"seed_{seed}"
+                where = [f"--trainer.default_root_dir={run_dir}", *logger_dir_args(configs, run_dir), *extra]
+                where += [] if seed is None else [f"--seed_everything={seed}"]
+                print("unisplat fit " + " ".join(f"--config {c}" for c in configs) + " " + " ".join(where))
         return
     out.mkdir(parents=True, exist_ok=True)
     records = []
     for name, ov in zip(names, args.overrides):
-        print(f"[grid] {name} ...", flush=True)
-        records.append(run_one(name, args.base, Path(ov), out, extra, args.eval_config, args.eval_arg))
-        r = records[-1]
-        print(f"[grid] {name}: {r.get('error') or 'ok'} (fit {r['fit_seconds']} s)", flush=True)
+        for seed in seeds:
+            label = name if seed is None else f"{name} seed {seed}"
+            print(f"[grid] {label} ...", flush=True)
+            records.append(run_one(name, args.base, Path(ov), out, extra, args.eval_config, args.eval_arg, seed))
+            r = records[-1]
+            capped = " — time-capped at step {global_step} of {max_steps}".format(**r) if r.get("time_capped") else ""
+            print(f"[grid] {label}: {r.get('error') or 'ok'} (fit {r['fit_seconds']} s){capped}", flush=True)
     table = summary_table(records, args.metrics, args.eval_columns if args.eval_config else ())
     write_text_atomic(out / "grid.json", json.dumps(records, indent=2))
     write_text_atomic(out / "grid.md", table + "\n")
     print(table)
-    failed = [r["name"] for r in records if r.get("error") is not None or r["returncode"] != 0]
+    failed = sorted({r["name"] for r in records if not _ok(r)})
     if failed:
         raise SystemExit(f"unisplat grid: cells {failed} failed (see their logs under {out})")
 
