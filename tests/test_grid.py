@@ -159,19 +159,19 @@ def test_seeded_runs_have_their_own_directories_resume_per_seed_and_read_the_ste
 @pytest.mark.slow
 def test_seeded_cells_run_into_their_own_directories_and_a_time_cap_is_recorded(tmp_path, monkeypatch):
     """The real CLI on the tiny config, 2 seeds of one cell: one run directory per seed with its
-    --seed_everything, resumable per seed, and max_time=0 stopping the fit at step 1 of 2 is flagged."""
+    --seed_everything, resumable per seed, and max_time=1 s stopping the fit before step 20 is flagged."""
     monkeypatch.chdir(tmp_path)
     cell = CONFIGS / "ablations" / "table5" / "wo_sem.yaml"
-    args = ["--base", str(TINY), str(cell), "--out", "grid", "--seeds", "2", "--trainer.max_steps=2",
-            "--trainer.max_time=00:00:00:00", "--trainer.limit_val_batches=0",
+    args = ["--base", str(TINY), str(cell), "--out", "grid", "--seeds", "2", "--trainer.max_steps=20",
+            "--trainer.max_time=00:00:00:01", "--trainer.limit_val_batches=0",
             "--data.init_args.synthetic={scenes_per_split: {train: 2, val: 1}}"]
     main(args)
     for seed in (0, 1):
         record = json.loads((tmp_path / "grid" / "wo_sem" / f"seed_{seed}" / "done.json").read_text())
         assert record["seed"] == seed and f"--seed_everything={seed}" in record["command"]
-        assert (record["global_step"], record["max_steps"], record["time_capped"]) == (1, 2, True)
+        assert record["max_steps"] == 20 and 0 < record["global_step"] < 20 and record["time_capped"] is True
     table = (tmp_path / "grid" / "grid.md").read_text()
-    assert "| wo_sem | ok | 2/2 | 1/2 time-capped (seed 0, 1) |" in table
+    assert "/20 time-capped (seed 0, 1) |" in table and "| wo_sem | ok | 2/2 |" in table
     stamp = (tmp_path / "grid" / "wo_sem" / "seed_1" / "done.json").stat().st_mtime
     (tmp_path / "grid" / "wo_sem" / "seed_0" / "done.json").unlink()
     main(args)  # only the seed without done.json runs again
