@@ -209,6 +209,7 @@ class ModelOutput(_TensorContainer):
     tokens: Float[Tensor, "b v n c"]
     cls: Float[Tensor, "b c"]
     render_alpha: Float[Tensor, "b v 1 h w"] | None = None
+    rgb_background: Float[Tensor, "b 3"] | None = None  # behind every RGB render (UniSplat background); None = black
 
 
 __all__ = ["Cameras", "Gaussians", "RenderOutput", "Teacher", "Batch", "ModelOutput"]

@@ -38,6 +38,7 @@ from unisplat.models.masking import (
 )
 from unisplat.models.encoder import MultiViewEncoder
 from unisplat.models.heads.view_flow import ViewFlowTokens
+from unisplat.models.image_colour import BACKGROUNDS, context_mean_background, image_shortcut
 from unisplat.registry import DECODERS, ENCODERS, HEADS, RENDERERS, Registry
 from unisplat.render import SplatRenderer
 from unisplat.safeload import load_torch_file
@@ -91,6 +92,16 @@ class UniSplat(nn.Module):
         teacher_sem_dim: width the 1×1 conv expands S to (the teacher's feature dimension).
         init_depth: depth of every G_geo centre and of the point head's prior at init (the scene scale the
             teacher's points live in).
+        rgb_shortcut: G_app colours start from the input image — rgb = σ(logit(I_src(π(μ))) + θ), the colour where
+            each appearance Gaussian's centre projects in its own view at C_final, θ the head's colour logit
+            (:func:`~unisplat.models.image_colour.image_shortcut`; the image input of pixelSplat/MVSplat/NoPoSplat's
+            Gaussian heads). False = the paper's θ alone.
+        background: colour behind the Gaussians in every RGB render: ``black`` (0) or ``context_mean`` (the mean
+            colour of the scene's input views, also behind target-view renders).
+        random_train_background: in training mode every scene's renders get a uniformly random background colour
+            instead (drawn with the mask seed when one is given), so the photometric loss accepts only Gaussians that
+            cover the views; with a learnable-looking background (``context_mean``) the tiny model otherwise turns
+            its Gaussians transparent (context α 0.36 after 300 steps) and blends with it.
         compile_blocks: compile every transformer block (encoder, decoder) with ``torch.compile`` (inductor,
             on first use; weights and state-dict keys unchanged). Off by default: on the shared 2-core CPU
             the first compiled step of the tiny config did not finish within 20 min (load ~14), so it cannot
@@ -123,6 +134,9 @@ class UniSplat(nn.Module):
         local_gaussian_skip: bool = True,
         teacher_sem_dim: int = 512,
         init_depth: float = 2.5,
+        rgb_shortcut: bool = False,
+        background: str = "black",
+        random_train_background: bool = False,
         compile_blocks: bool = False,
     ) -> None:
         super().__init__()
@@ -130,6 +144,8 @@ class UniSplat(nn.Module):
             raise ValueError(f"UniSplat: enc_mask must be one of {ENCODER_MASKS}, got {enc_mask!r}")
         if dec_mask not in DECODER_MASKS:
             raise ValueError(f"UniSplat: dec_mask must be one of {DECODER_MASKS}, got {dec_mask!r}")
+        if background not in BACKGROUNDS:
+            raise ValueError(f"UniSplat: background must be one of {BACKGROUNDS}, got {background!r}")
         if init_depth <= 0:
             raise ValueError(f"UniSplat: init_depth must be > 0, got {init_depth}")
         self.image_size = (int(image_size[0]), int(image_size[1]))
@@ -137,6 +153,8 @@ class UniSplat(nn.Module):
         self.dec_mask, self.dec_mask_ratio = dec_mask, float(dec_mask_ratio)
         self.coarse_to_fine, self.local_gaussian_skip = bool(coarse_to_fine), bool(local_gaussian_skip)
         self.teacher_sem_dim, self.init_depth = int(teacher_sem_dim), float(init_depth)
+        self.rgb_shortcut, self.background = bool(rgb_shortcut), background
+        self.random_train_background = bool(random_train_background)
         self._supplied: dict[str, int] = {}
         self.encoder = self._part("encoder", ENCODERS, encoder, self.image_size)
         self.patch_size, self.gaussian_grid = self.encoder.patch_size, self.encoder.gaussian_grid
@@ -190,7 +208,9 @@ class UniSplat(nn.Module):
             "image_size": self.image_size, "enc_mask": self.enc_mask, "enc_mask_ratio": self.enc_mask_ratio,
             "dec_mask": self.dec_mask, "dec_mask_ratio": self.dec_mask_ratio, "coarse_to_fine": self.coarse_to_fine,
             "local_gaussian_skip": self.local_gaussian_skip, "teacher_sem_dim": self.teacher_sem_dim,
-            "init_depth": self.init_depth, "compile_blocks": self.compile_blocks, "view_flow": None,
+            "init_depth": self.init_depth, "rgb_shortcut": self.rgb_shortcut, "background": self.background,
+            "random_train_background": self.random_train_background,
+            "compile_blocks": self.compile_blocks, "view_flow": None,
         }  # fmt: skip
         args = {**plain(knobs), **parts, "renderer": part_tree(self.renderer)}
         return {"class_path": class_path(self), "init_args": args}
@@ -242,7 +262,10 @@ class UniSplat(nn.Module):
         cam_f = decode_cameras(cams_final[-1], hw)
         g_anchor, anchor_latent = self.gaussian_anchor(self.local_gaussian_tokens(dec), g_geo)
         g_sem, g_app = self.fine_gaussians(g_anchor, anchor_latent)
-        views = self.render_sets(g_sem, g_app, cam_f, VIEW_CHANNELS)
+        if self.rgb_shortcut:
+            g_app = image_shortcut(g_app, images, cam_f)
+        background = self.render_background(images, mask_seed)
+        views = self.render_sets(g_sem, g_app, cam_f, VIEW_CHANNELS, background)
         points, conf = self.point_head(dec.layers, dec.grid_hw, hw)
         return ModelOutput(
             pose_enc_coarse=cams_coarse,
@@ -265,7 +288,16 @@ class UniSplat(nn.Module):
             points_conf=conf,
             tokens=enc.tokens,
             cls=enc.pooled(),
+            rgb_background=background,
         )
+
+    def render_background(self, images: Float[Tensor, "b v 3 h w"], mask_seed: int | None) -> Tensor | None:
+        """The [b, 3] colour behind this pass's RGB renders (None = black): random per scene in training with
+        ``random_train_background``, else the ``background`` setting."""
+        if self.training and self.random_train_background:
+            colour = torch.rand(images.shape[0], 3, generator=mask_generator(None if mask_seed is None else mask_seed + 1))
+            return colour.to(images.device)
+        return context_mean_background(images) if self.background == "context_mean" else None
 
     def local_gaussian_tokens(self, dec: DecoderOutput) -> Float[Tensor, "b v g c"]:
         """The decoder's Gaussian tokens, plus (``local_gaussian_skip``) the mean decoder patch token over each
@@ -306,12 +338,14 @@ class UniSplat(nn.Module):
         depth) from G_app, ``sem`` (S) from G_sem and ``sem_expanded`` (S at H/2 at the teacher's width, as
         the OVSS protocol reads it). Returns the features by name, the depth (None unless asked) and the
         alpha of the first set rendered (G_app's when rgb or depth is asked)."""
-        return self.render_sets(output.g_sem, output.g_app, cameras, channels)
+        return self.render_sets(output.g_sem, output.g_app, cameras, channels, output.rgb_background)
 
     def render_sets(
-        self, g_sem: Gaussians, g_app: Gaussians, cameras: Cameras, channels: tuple[str, ...]
+        self, g_sem: Gaussians, g_app: Gaussians, cameras: Cameras, channels: tuple[str, ...],
+        rgb_background: Float[Tensor, "b 3"] | None = None,
     ) -> RenderOutput:
-        """The named channels of :meth:`render_views` from G_sem / G_app (one pass when they are one set)."""
+        """The named channels of :meth:`render_views` from G_sem / G_app (one pass when they are one set), RGB
+        over ``rgb_background`` (None = black)."""
         unknown = [c for c in channels if c not in VIEW_CHANNELS]
         if isinstance(channels, str) or not channels or unknown:
             raise ValueError(f"UniSplat.render_views: channels must be a non-empty subset of {VIEW_CHANNELS}, got {channels!r}")
@@ -330,7 +364,8 @@ class UniSplat(nn.Module):
         depth = alpha = None
         for gaussians, names, with_depth in sets:
             mode = ("RGB+ED" if with_depth else "RGB") if names else "ED"
-            out = self.renderer(gaussians, cameras, channels=names or ("rgb",), mode=mode)
+            bg = {"rgb": rgb_background[:, None]} if rgb_background is not None and "rgb" in names else None
+            out = self.renderer(gaussians, cameras, channels=names or ("rgb",), mode=mode, backgrounds=bg)
             features.update(out.features)
             depth = out.depth if with_depth else depth
             alpha = out.alpha if alpha is None else alpha
