@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from unisplat.losses.semantic import semantic_distillation
+from unisplat.losses.semantic import cosine_distance, semantic_distillation
 
 
 def features(*pixels: tuple[float, float]) -> torch.Tensor:
@@ -36,3 +36,24 @@ def test_gradient_and_shape_check():
     assert pred.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="teacher"):
         semantic_distillation(pred, torch.randn(2, 2, 8, 4, 5))
+
+
+def test_cosine_distance_matches_torch_cosine_similarity_values_and_gradients():
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(2, 3, 16, 5, 6, generator=g, dtype=torch.float64)
+    b = torch.randn(2, 3, 16, 5, 6, generator=g, dtype=torch.float64)
+    a[0, 0, :, 1, 2] = 0.0  # a zero vector: its norm is clamped at eps, the distance is 1 (as torch's)
+    weight = torch.randn(2, 3, 5, 6, generator=g, dtype=torch.float64)
+    grads = []
+    for fn in (cosine_distance, lambda x, y: 1.0 - torch.nn.functional.cosine_similarity(x, y, dim=-3, eps=1e-8)):
+        x, y = a.clone().requires_grad_(True), b.clone().requires_grad_(True)
+        value = fn(x, y)
+        (value * weight).sum().backward()
+        grads.append((value.detach(), x.grad, y.grad))
+    for ours, torch_s in zip(*grads):
+        torch.testing.assert_close(ours, torch_s, rtol=1e-10, atol=1e-12)
+    assert grads[0][0][0, 0, 1, 2] == 1.0
+    tiny = torch.full((1, 4, 1, 1), 1e-12)  # both norms below eps: clamped, as torch clamps them
+    other = torch.ones(1, 4, 1, 1)
+    expected = 1.0 - torch.nn.functional.cosine_similarity(tiny, other, dim=-3, eps=1e-8)
+    torch.testing.assert_close(cosine_distance(tiny, other), expected)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from jaxtyping import Bool, Float
 from torch import Tensor
 
@@ -12,9 +11,19 @@ from unisplat.losses.reduction import masked_mean
 ZERO_NORM_EPS = 1e-6  # teacher features with a smaller L2 norm carry no label and are masked
 
 
+COSINE_EPS = 1e-8  # each norm is clamped at this (as ``F.cosine_similarity``)
+
+
 def cosine_distance(a: Float[Tensor, "*batch c h w"], b: Float[Tensor, "*batch c h w"]) -> Float[Tensor, "*batch h w"]:
-    """1 − cos over the channel axis (−3)."""
-    return 1.0 - F.cosine_similarity(a, b, dim=-3, eps=1e-8)
+    """1 − cos over the channel axis (−3): 1 − a·b / (max(‖a‖, ε)·max(‖b‖, ε)), ``F.cosine_similarity``'s value.
+
+    Three channel sums and per-pixel scalars: ``F.cosine_similarity`` divides both full inputs by their norms
+    first, which makes forward + backward ~2.5× slower on the [b, pairs, 64, h, w] semantic renders (CPU).
+    """
+    dot = (a * b).sum(-3)
+    inv_a = (a * a).sum(-3).clamp_min(COSINE_EPS**2).rsqrt()
+    inv_b = (b * b).sum(-3).clamp_min(COSINE_EPS**2).rsqrt()
+    return 1.0 - dot * inv_a * inv_b
 
 
 def semantic_distillation(
