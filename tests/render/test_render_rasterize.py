@@ -141,6 +141,30 @@ def test_vjp_with_clamped_alpha_and_early_stop(monkeypatch):
     _assert_vjp_matches(scene, 15, 13, seed=4, tile_size=16, render_mode="RGB+D")
 
 
+def test_backward_is_the_same_with_or_without_the_forwards_alphas(monkeypatch):
+    """ChunkSettings.keep: the backward reuses the forward's α and transmittance of the blocks that fit (all,
+    some or none here, K-blocks of 2 with clamps and stops) and recomputes the rest: identical gradients, also
+    on a second backward of the same graph."""
+    scene = random_scene(cams=2, n=16, width=15, height=13, seed=2, max_opacity=1.0)
+    scene["means"] = scene["means"] * 0.3
+    scene["opacities"] = torch.where(torch.arange(16) % 3 == 0, 1.0, scene["opacities"].clamp_min(0.6))
+    weights = torch.randn(2, 13, 15, 5, generator=torch.Generator().manual_seed(0))
+    grads = []
+    for keep in (0, 2000, 1 << 30):
+        monkeypatch.setattr(ChunkSettings, "for_device", staticmethod(lambda device, keep=keep: ChunkSettings(64, 2, keep)))
+        inputs = {k: scene[k].clone().requires_grad_() for k in DIFFERENTIABLE}
+        out, alpha, _ = rasterize(*(inputs.get(k, scene[k]) for k in NAMES), 15, 13, render_mode="RGB+D", tile_size=4)
+        loss = (out * weights[..., :4]).sum() + (alpha[..., 0] * weights[..., 4]).sum()
+        first = torch.autograd.grad(loss, list(inputs.values()), retain_graph=True)
+        second = torch.autograd.grad(loss, list(inputs.values()))
+        for a, b in zip(first, second):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+        grads.append(first)
+    for other in grads[1:]:
+        for a, b in zip(other, grads[0]):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
 def test_tile_size_does_not_change_the_image():
     scene = random_scene(cams=2, n=16, width=37, height=29, seed=8)
     renders = [_run(scene, 37, 29, render_mode="RGB+D", tile_size=s)[0] for s in (2, 8, 16, 32)]

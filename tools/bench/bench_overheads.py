@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import importlib
 import importlib.util
 import os
@@ -86,10 +87,23 @@ def _old_gather():
     return _patched((reprojection, "sample", _old_sample), (reprojection, "at_source", _old_at_source))
 
 
+def _old_recompute():
+    composite = importlib.import_module("unisplat.render.composite")
+    settings = composite.ChunkSettings
+    default = settings.for_device
+
+    def recompute(device):
+        return dataclasses.replace(default(device), keep=0)
+
+    return _patched((settings, "for_device", staticmethod(recompute)))
+
+
 # name -> (what changed, context manager factory that switches back to the baseline)
 CHANGES = {
     "cosine": ("L_recalib_sem / L_sem: 1 − cos as three channel sums, not F.cosine_similarity", _old_cosine),
     "gather": ("Reprojection.sample / at_source: index_select instead of [:, idx]", _old_gather),
+    "recompute": ("renderer backward: reuses the forward's α and transmittance (ChunkSettings.keep) instead of "
+                  "recomputing them", _old_recompute),
 }
 
 

@@ -95,15 +95,20 @@ def param_grads(params: Tensor, d_sigma: Tensor, basis: Tensor, tile_size: int) 
     return torch.stack([a * sx + b * sy, b * sx + c * sy, 0.5 * sxx, sxy, 0.5 * syy, -q0 / safe_o], dim=-1)
 
 
-def block_backward(params, cols, g_acc, t_start, r, s_after, tile_size, basis):
-    """Recompute one block; return (∂L/∂params [T,Kb,6], ∂L/∂cols [T,Kb,D], Σ_block w·g [T,P]).
+def block_backward(params, cols, g_acc, t_start, r, s_after, tile_size, basis, saved=None):
+    """One block's backward; return (∂L/∂params [T,Kb,6], ∂L/∂cols [T,Kb,D], Σ_block w·g [T,P]).
+
+    ``saved``: the forward's (α, clamps, transmittance buffer) of this block, or None to recompute them.
 
     With g_i = ∂L/∂out · c_i and S_i = Σ_{j>i} w_j g_j (this block and later ones, ``s_after``):
     ∂L/∂α_i = T_i g_i − (S_i + r)/(1 − α_i), r = ∂L/∂T_final · T_final; ∂L/∂σ = −∂L/∂α · α where α
     is neither clamped at 0.999 nor skipped, and 0 after the pixel's stop.
     """
-    a, clamps = alpha(params, tile_size)
-    buf = transmittance(a, t_start)
+    if saved is None:
+        a, clamps = alpha(params, tile_size)
+        buf = transmittance(a, t_start)
+    else:
+        a, clamps, buf = saved  # read only here: a second backward (retain_graph) finds them unchanged
     t_excl = buf[..., :-1]
     weights = a * t_excl
     # −α where α has a gradient (clamped entries pass none to σ or o)

@@ -24,16 +24,21 @@ from unisplat.render.tiles import Binning, Chunk, TileGrid, plan_chunks
 
 @dataclass(frozen=True)
 class ChunkSettings:
-    """Work per chunk: ``budget`` elements of [T, P, K_block]; K is split into blocks of ``max_block``."""
+    """Work per chunk: ``budget`` elements of [T, P, K_block]; K is split into blocks of ``max_block``.
+
+    ``keep``: elements of the forward's α and transmittance [T, P, K_block (+1)] kept for the backward per
+    composite call; blocks beyond it are recomputed in the backward (the same values either way).
+    """
 
     budget: int
     max_block: int
+    keep: int = 0
 
     @staticmethod
     def for_device(device: torch.device) -> "ChunkSettings":
         if device.type == "cuda":
-            return ChunkSettings(budget=1 << 24, max_block=1024)
-        return ChunkSettings(budget=1 << 20, max_block=1024)
+            return ChunkSettings(budget=1 << 24, max_block=1024, keep=1 << 26)
+        return ChunkSettings(budget=1 << 20, max_block=1024, keep=1 << 25)
 
 
 @dataclass
@@ -77,8 +82,24 @@ class _ChunkView:
         return params, colors.index_select(0, ids).view(*pos.shape, -1), flat, ids
 
 
-def _forward_chunk(view: _ChunkView, tile_size: int, colors: Tensor, keep_starts: bool):
-    """Composite one chunk: acc [T, P, D], T_final [T, P] and the T at each block start (for the backward)."""
+class _Kept:
+    """What the backward needs of each forward block: the T at its start and, while ``room`` (elements)
+    lasts, its α, clamp flag and transmittance buffer (else None: the backward recomputes them)."""
+
+    def __init__(self, room: int) -> None:
+        self.room = room
+
+    def block(self, t_start: Tensor, a: Tensor, clamps: bool, buf: Tensor) -> tuple[Tensor, tuple | None]:
+        size = a.numel() + buf.numel()
+        if size > self.room:
+            return t_start, None
+        self.room -= size
+        return t_start, (a, clamps, buf)
+
+
+def _forward_chunk(view: _ChunkView, tile_size: int, colors: Tensor, kept: _Kept | None):
+    """Composite one chunk: acc [T, P, D], T_final [T, P] and, with ``kept``, what the backward needs of each
+    block (its start T, and its α and transmittance while they fit)."""
     tiles, pixels = view.chunk.tiles.numel(), tile_size**2
     acc = colors.new_zeros(tiles, pixels, colors.shape[-1])
     t_run = colors.new_ones(tiles, pixels)  # T so far; 0 once the pixel has stopped
@@ -86,11 +107,12 @@ def _forward_chunk(view: _ChunkView, tile_size: int, colors: Tensor, keep_starts
     starts = []
     for k0 in view.starts():
         params, cols, _, _ = view.block(k0, colors)
-        a, _ = blocks.alpha(params, tile_size)
-        if keep_starts:
-            starts.append(t_run)
+        a, clamps = blocks.alpha(params, tile_size)
         buf = blocks.transmittance(a, t_run)
-        weights = a.mul_(buf[..., :-1])
+        saved = None if kept is None else kept.block(t_run, a, clamps, buf)
+        if kept is not None:
+            starts.append(saved)
+        weights = a.mul_(buf[..., :-1]) if saved is None or saved[1] is None else a * buf[..., :-1]
         if blocks.stops_in_block(buf):
             weights.mul_(blocks.included(buf))
             # T at the stop = the smallest T above 1e-4 (T only falls)
@@ -113,8 +135,9 @@ def _backward_chunk(view: _ChunkView, tile_size: int, colors: Tensor, g_acc, g_t
     s_after = torch.zeros_like(t_final)
     for index in reversed(range(len(starts))):
         params, cols, flat, ids = view.block(index * view.chunk.block, colors)
+        t_start, saved = starts[index]
         d_params, d_cols, block_total = blocks.block_backward(
-            params, cols, g_acc, starts[index], r, s_after, tile_size, basis
+            params, cols, g_acc, t_start, r, s_after, tile_size, basis, saved
         )
         s_after = s_after + block_total
         g_params.index_add_(0, flat, d_params.flatten(0, 1))  # list positions are unique (padding aside)
@@ -129,14 +152,16 @@ class _Composite(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, means2d, conics, opacities, colors, backgrounds, binning, chunks, height, width, expected_depth):
+    def forward(ctx, means2d, conics, opacities, colors, backgrounds, binning, chunks, settings, height, width,
+                expected_depth):  # fmt: skip
         keep = any(ctx.needs_input_grad[:5])
+        kept = _Kept(settings.keep) if keep else None
         lists = _Lists.build(means2d, conics, opacities, binning)
         grid = TileGrid(binning, height, width)
         acc, t_final = grid.new(colors, 0.0, colors.shape[-1]), grid.new(colors, 1.0)
         all_starts = []
         for chunk in chunks:
-            acc_c, t_c, starts = _forward_chunk(_ChunkView(chunk, binning, lists), grid.s, colors, keep)
+            acc_c, t_c, starts = _forward_chunk(_ChunkView(chunk, binning, lists), grid.s, colors, kept)
             grid.put(acc, chunk.tiles, acc_c)
             grid.put(t_final, chunk.tiles, t_c)
             all_starts.append(starts)
@@ -190,7 +215,7 @@ class _Composite(torch.autograd.Function):
         g_packed = colors.new_zeros(colors.shape[0], 6)
         g_packed.index_add_(0, binning.flat_ids, g_params[:-1])
         g_means2d, g_conics, g_opac = g_packed.split([2, 3, 1], dim=-1)
-        return g_means2d, g_conics, g_opac.squeeze(-1), g_colors, g_bg, None, None, None, None, None
+        return g_means2d, g_conics, g_opac.squeeze(-1), g_colors, g_bg, None, None, None, None, None, None
 
 
 def composite(
@@ -213,5 +238,5 @@ def composite(
     chunks = plan_chunks(binning, settings.budget, settings.max_block)
     return _Composite.apply(
         means2d.reshape(-1, 2), conics.reshape(-1, 3), opacities.reshape(-1), colors.reshape(-1, colors.shape[-1]),
-        backgrounds, binning, chunks, height, width, expected_depth,
+        backgrounds, binning, chunks, settings, height, width, expected_depth,
     )  # fmt: skip
