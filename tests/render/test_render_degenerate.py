@@ -132,6 +132,41 @@ def test_non_finite_parameters_raise(name, bad):
         _call(scene)
 
 
+@pytest.mark.parametrize("name", ["means", "quats", "scales", "opacities", "viewmats", "Ks"])
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_unchecked_non_finite_gaussians_are_culled(name, bad):
+    """check_finite=False skips the NaN/Inf test; a non-finite Gaussian (or camera) then renders nothing
+    instead of breaking the binning, and the rest of the image is as without it."""
+    scene = random_scene(n=8, seed=0)
+    if name in ("viewmats", "Ks"):
+        scene[name][0, 0, 0] = bad  # camera 0's R00 / fx
+    else:
+        scene[name].reshape(8, -1)[1, 0] = bad  # Gaussian 1
+    out, alpha, meta = _call(scene, check_finite=False, render_mode="RGB+D")
+    assert torch.isfinite(out).all() and torch.isfinite(alpha).all()
+    clean = random_scene(n=8, seed=0)
+    radii = meta["radii"]
+    culled = (radii == 0).all(-1)
+    if name in ("viewmats", "Ks"):  # one camera entry: that camera sees nothing
+        assert culled[0].all() and alpha[0].max() == 0
+        return
+    if bad == float("inf") and name == "opacities":  # o = inf composites as o ≥ 0.999 (α clamped)
+        return
+    clean["opacities"][1] = 0.0
+    expected, expected_alpha, _ = _call(clean, render_mode="RGB+D")
+    torch.testing.assert_close(out, expected)
+    torch.testing.assert_close(alpha, expected_alpha)
+
+
+def test_unchecked_non_finite_colours_reach_the_image():
+    scene = random_scene(n=8, seed=0)
+    scene["colors"][:] = float("nan")
+    out, _, _ = _call(scene, check_finite=False)
+    assert torch.isnan(out).any()
+    with pytest.raises(ValueError, match="colors contains NaN or Inf"):
+        _call(scene)
+
+
 @pytest.mark.parametrize(
     ("kw", "message"),
     [

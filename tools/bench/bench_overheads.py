@@ -4,14 +4,17 @@
 
 The task and one batch come from the config (as ``bench_train_step.py`` builds them). A step here is forward
 (fixed mask seed) + objective + backward, gradients cleared; no optimiser step, so every arm sees the same
-weights and does the same arithmetic. Each change listed in ``CHANGES`` can be switched back to the code it
+weights and does the same arithmetic (``--part render`` / ``objective`` time only the step's rasterize calls
+on their captured inputs, or only the objective on fixed model outputs). Each change listed in ``CHANGES`` can be switched back to the code it
 replaced (kept below as the baseline). Arms, timed interleaved (the order rotates every repeat):
 
 - ``new``: the code as it is;
 - ``old``: every change switched back (the code before these changes);
 - ``new, old <change>``: only that change switched back — its cost is this arm minus ``new``.
 
-Every arm's loss and gradient norm are printed beside its time: they must agree to float rounding.
+Every arm's loss and gradient norm are printed beside its time: they must agree to float rounding. The
+minimum over repeats is printed too (under load it is the steadier of the two). A last line times the
+renderer's NaN/Inf input test (``RasterSettings.check_finite``) on the rasterize inputs of one step.
 On the shared 2-core CPU the timings depend on what else runs: the load average is printed before and after.
 """
 
@@ -98,12 +101,25 @@ def _old_recompute():
     return _patched((settings, "for_device", staticmethod(recompute)))
 
 
+def _old_views():
+    composite = importlib.import_module("unisplat.render.composite")
+    new_backward = composite._Composite._backward
+
+    def rebuilding_backward(ctx, g_image, g_alpha):  # the old backward built each chunk's view again
+        ctx.views = [composite._ChunkView(view.chunk, ctx.binning, ctx.lists) for view in ctx.views]
+        return new_backward(ctx, g_image, g_alpha)
+
+    return _patched((composite._Composite, "_backward", staticmethod(rebuilding_backward)))
+
+
 # name -> (what changed, context manager factory that switches back to the baseline)
 CHANGES = {
     "cosine": ("L_recalib_sem / L_sem: 1 − cos as three channel sums, not F.cosine_similarity", _old_cosine),
     "gather": ("Reprojection.sample / at_source: index_select instead of [:, idx]", _old_gather),
     "recompute": ("renderer backward: reuses the forward's α and transmittance (ChunkSettings.keep) instead of "
                   "recomputing them", _old_recompute),
+    "views": ("renderer backward: reuses the forward's per-chunk list positions instead of building them again",
+              _old_views),
 }
 
 
@@ -114,24 +130,95 @@ def _arms(names: list[str]) -> dict[str, list[str]]:
     return arms
 
 
-def run(config: Path, repeats: int, changes: list[str]) -> str:
+def _grad_norm(tensors) -> float:
+    return float(torch.linalg.vector_norm(torch.stack([t.norm() for t in tensors if t is not None])))
+
+
+def _step_work(task, batch):
+    """forward + objective + backward of the task; returns (loss, gradient norm)."""
+    params = [p for p in task.parameters() if p.requires_grad]
+
+    def work() -> tuple[float, float]:
+        output = task(batch, mask_seed=0)
+        loss, _ = task.objective(output, batch)
+        loss.backward()
+        norm = _grad_norm([p.grad for p in params])
+        for p in params:
+            p.grad = None
+        return float(loss.detach()), norm
+
+    return work
+
+
+def _render_work(task, batch):
+    """The rasterize calls of one forward on their captured inputs, forward + backward against fixed random
+    output weights; returns (Σ weighted outputs, gradient norm)."""
+    render = importlib.import_module("unisplat.render.render")
+    calls, rasterize = [], render.rasterize
+
+    def capture(*args, **kwargs):
+        calls.append(([a.detach().clone() if torch.is_tensor(a) else a for a in args], kwargs))
+        return rasterize(*args, **kwargs)
+
+    with _patched((render, "rasterize", capture)):
+        task(batch, mask_seed=0)
+    g = torch.Generator().manual_seed(0)
+    weights = []
+    for args, kwargs in calls:
+        with torch.no_grad():
+            out, alpha, _ = rasterize(*args, **kwargs)
+        weights.append((torch.randn(out.shape, generator=g), torch.randn(alpha.shape, generator=g)))
+
+    def work() -> tuple[float, float]:
+        total, grads = 0.0, []
+        for (args, kwargs), (w_out, w_alpha) in zip(calls, weights):
+            leaves = [a.requires_grad_() if i < 5 else a for i, a in enumerate(args)]  # Gaussian parameters
+            out, alpha, _ = rasterize(*leaves, **kwargs)
+            value = (out * w_out).sum() + (alpha * w_alpha).sum()
+            grads += torch.autograd.grad(value, leaves[:5])
+            total += float(value.detach())
+        return total, _grad_norm(grads)
+
+    return work
+
+
+def _objective_work(task, batch):
+    """The objective on one forward's output (its tensors made leaves), forward + backward."""
+    with torch.no_grad():
+        output = task(batch, mask_seed=0)
+    fields = {}
+    for field in dataclasses.fields(output):
+        value = getattr(output, field.name)
+        if torch.is_tensor(value) and value.is_floating_point():
+            value = value.detach().clone().requires_grad_()
+        fields[field.name] = value
+    output = type(output)(**fields)
+    leaves = [v for v in fields.values() if torch.is_tensor(v) and v.requires_grad]
+
+    def work() -> tuple[float, float]:
+        loss, _ = task.objective(output, batch)
+        return float(loss.detach()), _grad_norm(torch.autograd.grad(loss, leaves, allow_unused=True))
+
+    return work
+
+
+PARTS = {"step": ("forward + objective + backward", _step_work),
+         "render": ("the rasterize calls of one step, forward + backward", _render_work),
+         "objective": ("the objective on fixed model outputs, forward + backward", _objective_work)}  # fmt: skip
+
+
+def run(config: Path, repeats: int, changes: list[str], part: str = "step") -> str:
     bench = _sibling("bench_train_step")
     task, datamodule = bench.build(config, None)
     with tempfile.TemporaryDirectory(prefix="bench_overheads_") as tmp:
         batch = bench.one_batch(datamodule, Path(tmp))
     task = task.train()
-    params = [p for p in task.parameters() if p.requires_grad]
+    work = PARTS[part][1](task, batch)
 
     def step() -> tuple[float, float, float]:
         start = time.perf_counter()
-        output = task(batch, mask_seed=0)
-        loss, _ = task.objective(output, batch)
-        loss.backward()
-        elapsed = time.perf_counter() - start
-        grad_norm = float(torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in params if p.grad is not None])))
-        for p in params:
-            p.grad = None
-        return elapsed, float(loss.detach()), grad_norm
+        value, grad_norm = work()
+        return time.perf_counter() - start, value, grad_norm
 
     arms = _arms(changes)
 
@@ -152,24 +239,54 @@ def run(config: Path, repeats: int, changes: list[str]) -> str:
             elapsed, loss, grad_norm = timed(arm)
             times[arm].append(elapsed)
             values[arm] = (loss, grad_norm)
+    check = _finite_check_cost(task, batch, repeats)
     load_after = os.getloadavg()
     med = {arm: statistics.median(t) for arm, t in times.items()}
     lines = [
-        f"## {config.stem}: batch {list(batch.images.shape)}, step = forward + objective + backward, "
+        f"## {config.stem}: batch {list(batch.images.shape)}, timed: {PARTS[part][0]}, "
         f"median of {repeats} interleaved repeats",
         f"torch threads {torch.get_num_threads()}; load average before {' '.join(f'{x:.2f}' for x in load_before)}, "
         f"after {' '.join(f'{x:.2f}' for x in load_after)}",
         "",
     ]
     lines += [f"- {name}: {CHANGES[name][0]}" for name in changes]
-    lines += ["", "| arm | median s | old / arm | arm − new (s) | loss | grad norm |", "|---|---|---|---|---|---|"]
+    best = {arm: min(t) for arm, t in times.items()}
+    lines += ["", "| arm | median s | old / arm | arm − new (s) | min s | old / arm (min) | value | grad norm |",
+              "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for arm in arms:
         loss, grad_norm = values[arm]
         lines.append(
             f"| {arm} | {med[arm]:.4f} | {med['old'] / med[arm]:.3f}× | {med[arm] - med['new']:+.4f} | "
-            f"{loss:.7g} | {grad_norm:.7g} |"
+            f"{best[arm]:.4f} | {best['old'] / best[arm]:.3f}× | {loss:.7g} | {grad_norm:.7g} |"
         )
+    lines += ["", f"RasterSettings.check_finite (on in every config): the NaN/Inf test of the {check[2]} rasterize calls "
+              f"of one step costs {1e3 * check[0]:.2f} ms = {100 * check[0] / med['new']:.2f}% of the timed part "
+              f"(the shape/dtype/device checks {1e3 * check[1]:.2f} ms)"]
     return "\n".join(lines)
+
+
+def _finite_check_cost(task, batch, repeats: int) -> tuple[float, float, int]:
+    """Seconds per step of the renderer's input checks with and without the NaN/Inf test (its difference,
+    and the rest), on the rasterize inputs of one forward; interleaved, medians."""
+    render = importlib.import_module("unisplat.render.render")
+    validation = importlib.import_module("unisplat.render.validation")
+    calls, rasterize = [], render.rasterize
+
+    def capture(*args, **kwargs):
+        calls.append((args[:7], kwargs.get("backgrounds"), kwargs["render_mode"]))
+        return rasterize(*args, **kwargs)
+
+    with _patched((render, "rasterize", capture)), torch.no_grad():
+        task(batch, mask_seed=0)
+    times = {True: [], False: []}
+    for r in range(max(repeats, 5) * 4):
+        for finite in (True, False) if r % 2 else (False, True):
+            start = time.perf_counter()
+            for tensors, backgrounds, mode in calls:
+                validation.check_tensors(*tensors, backgrounds, mode, finite=finite)
+            times[finite].append(time.perf_counter() - start)
+    on, off = statistics.median(times[True]), statistics.median(times[False])
+    return on - off, off, len(calls)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -177,9 +294,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--config", type=Path, default=ROOT / "configs" / "pretrain" / "tiny.yaml")
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--changes", nargs="+", choices=sorted(CHANGES), default=list(CHANGES))
+    p.add_argument("--part", choices=sorted(PARTS), default="step",
+                   help="what is timed: the whole step, or only its renders / its objective (steadier for small changes)")
     args = p.parse_args(argv)
     torch.manual_seed(0)
-    print(run(args.config, args.repeats, args.changes), flush=True)
+    print(run(args.config, args.repeats, args.changes, args.part), flush=True)
 
 
 if __name__ == "__main__":

@@ -127,10 +127,9 @@ def _forward_chunk(view: _ChunkView, tile_size: int, colors: Tensor, kept: _Kept
     return acc, torch.where(t_run > 0, t_run, t_final), starts
 
 
-def _backward_chunk(view: _ChunkView, tile_size: int, colors: Tensor, g_acc, g_t, t_final, starts, grads):
-    """Accumulate one chunk's gradients (blocks recomputed last to first) into ``grads``."""
+def _backward_chunk(view: _ChunkView, tile_size: int, colors: Tensor, g_acc, g_t, t_final, starts, grads, basis):
+    """Accumulate one chunk's gradients (blocks last to first) into ``grads``; ``basis``: the pixel moments."""
     g_params, g_colors = grads
-    basis = blocks.moment_basis(tile_size, colors.dtype, colors.device)
     r = g_t * t_final
     s_after = torch.zeros_like(t_final)
     for index in reversed(range(len(starts))):
@@ -159,12 +158,14 @@ class _Composite(torch.autograd.Function):
         lists = _Lists.build(means2d, conics, opacities, binning)
         grid = TileGrid(binning, height, width)
         acc, t_final = grid.new(colors, 0.0, colors.shape[-1]), grid.new(colors, 1.0)
-        all_starts = []
+        all_starts, views = [], []  # per chunk, for the backward (its list positions are built once)
         for chunk in chunks:
-            acc_c, t_c, starts = _forward_chunk(_ChunkView(chunk, binning, lists), grid.s, colors, kept)
+            view = _ChunkView(chunk, binning, lists)
+            acc_c, t_c, starts = _forward_chunk(view, grid.s, colors, kept)
             grid.put(acc, chunk.tiles, acc_c)
             grid.put(t_final, chunk.tiles, t_c)
             all_starts.append(starts)
+            views.append(view)
         image, t_image = grid.to_image(acc), grid.to_image(t_final)
         if not grid.whole:
             image, t_image = image.contiguous(), t_image.contiguous()
@@ -176,7 +177,7 @@ class _Composite(torch.autograd.Function):
             image[..., -1].div_(alpha.clamp(min=1e-10))
         if keep:
             ctx.save_for_backward(colors, t_final, t_image, backgrounds, depth_acc)
-            ctx.binning, ctx.chunks, ctx.starts, ctx.lists, ctx.grid = binning, chunks, all_starts, lists, grid
+            ctx.binning, ctx.views, ctx.starts, ctx.lists, ctx.grid = binning, views, all_starts, lists, grid
         return image, alpha
 
     @staticmethod
@@ -204,13 +205,15 @@ class _Composite(torch.autograd.Function):
         g_grid, g_t_grid = grid.from_image(g_image.contiguous()), grid.from_image(g_t.contiguous())
         g_params = torch.zeros_like(lists.params)
         g_colors = torch.zeros_like(colors)
-        for chunk, starts in zip(ctx.chunks, ctx.starts):
-            g_acc = grid.take(g_grid, chunk.tiles)
+        basis = blocks.moment_basis(grid.s, colors.dtype, colors.device)
+        for view, starts in zip(ctx.views, ctx.starts):
+            tiles = view.chunk.tiles
+            g_acc = grid.take(g_grid, tiles)
             if depth_scale is not None:
-                g_acc[..., -1] *= grid.take(depth_scale, chunk.tiles)
+                g_acc[..., -1] *= grid.take(depth_scale, tiles)
             _backward_chunk(
-                _ChunkView(chunk, binning, lists), grid.s, colors, g_acc, grid.take(g_t_grid, chunk.tiles),
-                grid.take(t_final, chunk.tiles), starts, (g_params, g_colors),
+                view, grid.s, colors, g_acc, grid.take(g_t_grid, tiles), grid.take(t_final, tiles), starts,
+                (g_params, g_colors), basis,
             )  # fmt: skip
         g_packed = colors.new_zeros(colors.shape[0], 6)
         g_packed.index_add_(0, binning.flat_ids, g_params[:-1])

@@ -46,7 +46,8 @@ def rasterize(
             "RGB+D" or "RGB+ED" (depth appended as the last channel).
         settings: the rasterizer options (:class:`~unisplat.render.settings.RasterSettings`; default its defaults).
         **options: single ``RasterSettings`` fields overriding ``settings`` (``near_plane``, ``far_plane``,
-            ``eps2d``, ``rasterize_mode``, ``backend``, ``tile_size``), as gsplat's ``rasterization`` takes them.
+            ``eps2d``, ``rasterize_mode``, ``backend``, ``tile_size``, ``check_finite``), as gsplat's
+            ``rasterization`` takes them.
 
     Returns:
         render_colors [..., C, H, W, X], render_alphas [..., C, H, W, 1] and meta (radii, means2d, depths,
@@ -59,7 +60,8 @@ def rasterize(
         known = [f.name for f in dataclasses.fields(RasterSettings)]
         raise ValueError(f"rasterize: unknown option(s) {sorted(options)}; RasterSettings has {known}") from err
     check_options(width, height, render_mode)
-    check_tensors(means, quats, scales, opacities, colors, viewmats, Ks, backgrounds, render_mode)
+    check_tensors(means, quats, scales, opacities, colors, viewmats, Ks, backgrounds, render_mode,
+                  finite=settings.check_finite)  # fmt: skip
     if settings.backend == "gsplat":
         from unisplat.render.gsplat_backend import rasterize_gsplat
 

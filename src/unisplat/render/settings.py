@@ -25,6 +25,11 @@ class RasterSettings:
         tile_size: tile edge in pixels; None picks the backend's fastest (torch: 8 on CPU, 16 on CUDA; gsplat:
             16). Every pixel a Gaussian can reach with α ≥ 1/255 lies inside its radius box, so the tile size
             changes the work split, never the image.
+        check_finite: test every tensor input for NaN/Inf on each call and raise naming it (one device sync
+            per call on CUDA; ~0.1% of a tiny-config CPU step). False skips only this test (shapes, dtypes
+            and devices are still checked): non-finite Gaussians are then culled by the projection (radius
+            0), and non-finite colours reach the image. Training runs have a per-step check anyway:
+            ``unisplat fit`` adds ``NonFiniteGuard``, which tests the loss and gradients.
     """
 
     near_plane: float = 0.01
@@ -33,6 +38,7 @@ class RasterSettings:
     rasterize_mode: RasterizeMode = "classic"
     backend: Backend = "torch"
     tile_size: int | None = None
+    check_finite: bool = True
 
     def __post_init__(self) -> None:
         if not self.near_plane < self.far_plane:
@@ -46,6 +52,8 @@ class RasterSettings:
         t = self.tile_size
         if t is not None and (isinstance(t, bool) or not isinstance(t, int) or t <= 0):
             raise ValueError(f"rasterize: tile_size must be a positive int, got {t!r}")
+        if not isinstance(self.check_finite, bool):
+            raise ValueError(f"rasterize: check_finite must be a bool, got {self.check_finite!r}")
 
 
 __all__ = ["BACKENDS", "RASTERIZE_MODES", "RasterSettings"]

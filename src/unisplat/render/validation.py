@@ -15,11 +15,13 @@ def _expect_shape(name: str, x: object, shape: tuple[int, ...], layout: str) -> 
         raise ValueError(f"rasterize: {name} must be {layout} = {shape}, got {tuple(x.shape)}")
 
 
-def _expect_finite(named: dict[str, Tensor]) -> None:
-    """Every tensor is floating point and finite (one device sync for all of them)."""
+def _expect_finite(named: dict[str, Tensor], finite: bool) -> None:
+    """Every tensor is floating point and, when ``finite``, finite (one device sync for all of them)."""
     for name, x in named.items():
         if not x.is_floating_point():
             raise ValueError(f"rasterize: {name} must be a floating-point tensor, got {x.dtype}")
+    if not finite:
+        return
     finite = torch.stack([torch.isfinite(x).all() for x in named.values()]).tolist()
     for name, ok in zip(named, finite):
         if not ok:
@@ -35,8 +37,10 @@ def check_options(width, height, render_mode) -> None:
         raise ValueError(f"rasterize: render_mode must be one of {RENDER_MODES}, got {render_mode!r}")
 
 
-def check_tensors(means, quats, scales, opacities, colors, viewmats, Ks, backgrounds, render_mode) -> None:
-    """Validate shapes (gsplat layout, batch dims equal), devices and finiteness of the tensor inputs."""
+def check_tensors(means, quats, scales, opacities, colors, viewmats, Ks, backgrounds, render_mode,
+                  finite: bool = True) -> None:  # fmt: skip
+    """Validate shapes (gsplat layout, batch dims equal), dtypes, devices and (``finite``) finiteness of the
+    tensor inputs."""
     if not isinstance(means, Tensor) or means.dim() < 2 or means.shape[-1] != 3:
         got = tuple(means.shape) if isinstance(means, Tensor) else type(means).__name__
         raise ValueError(f"rasterize: means must be [..., N, 3], got {got}")
@@ -65,4 +69,4 @@ def check_tensors(means, quats, scales, opacities, colors, viewmats, Ks, backgro
     for name, x in named.items():
         if x.device != means.device:
             raise ValueError(f"rasterize: {name} is on {x.device} but means is on {means.device}")
-    _expect_finite(named)
+    _expect_finite(named, finite)
