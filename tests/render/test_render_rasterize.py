@@ -165,6 +165,23 @@ def test_backward_is_the_same_with_or_without_the_forwards_alphas(monkeypatch):
             torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 
+@pytest.mark.parametrize("keep", [0, 1 << 30])
+def test_colour_only_backward_matches_the_full_backward(monkeypatch, keep):
+    """Only the colours need a gradient (the importance render J): the backward skips the geometry terms and
+    gives the same colour gradient as when everything needs one."""
+    monkeypatch.setattr(ChunkSettings, "for_device", staticmethod(lambda device: ChunkSettings(64, 2, keep)))
+    scene = random_scene(cams=2, n=16, width=15, height=13, seed=5, max_opacity=1.0, d=4)
+    weights = torch.randn(2, 13, 15, 4, generator=torch.Generator().manual_seed(1))
+    grads = []
+    for geometry in (True, False):
+        inputs = {k: scene[k].clone().requires_grad_(geometry or k == "colors") for k in NAMES}
+        out, alpha, _ = rasterize(*(inputs[k] for k in NAMES), 15, 13, tile_size=4)
+        ((out * weights).sum() + alpha.sum()).backward()
+        grads.append(inputs["colors"].grad)
+        assert geometry or inputs["means"].grad is None
+    torch.testing.assert_close(grads[1], grads[0], rtol=0, atol=0)
+
+
 def test_tile_size_does_not_change_the_image():
     scene = random_scene(cams=2, n=16, width=37, height=29, seed=8)
     renders = [_run(scene, 37, 29, render_mode="RGB+D", tile_size=s)[0] for s in (2, 8, 16, 32)]

@@ -112,6 +112,17 @@ def _old_views():
     return _patched((composite._Composite, "_backward", staticmethod(rebuilding_backward)))
 
 
+def _old_geometry():
+    composite = importlib.import_module("unisplat.render.composite")
+    new_backward = composite._Composite._backward
+
+    def geometry_backward(ctx, g_image, g_alpha):  # the old backward computed the geometry terms always
+        ctx.needs_input_grad = (True, True, True, *ctx.needs_input_grad[3:])
+        return new_backward(ctx, g_image, g_alpha)
+
+    return _patched((composite._Composite, "_backward", staticmethod(geometry_backward)))
+
+
 # name -> (what changed, context manager factory that switches back to the baseline)
 CHANGES = {
     "cosine": ("L_recalib_sem / L_sem: 1 − cos as three channel sums, not F.cosine_similarity", _old_cosine),
@@ -120,6 +131,8 @@ CHANGES = {
                   "recomputing them", _old_recompute),
     "views": ("renderer backward: reuses the forward's per-chunk list positions instead of building them again",
               _old_views),
+    "colour_only": ("renderer backward: only ∂L/∂colours when the geometry needs no gradient (the importance "
+                    "render J)", _old_geometry),
 }
 
 
@@ -151,13 +164,15 @@ def _step_work(task, batch):
 
 
 def _render_work(task, batch):
-    """The rasterize calls of one forward on their captured inputs, forward + backward against fixed random
-    output weights; returns (Σ weighted outputs, gradient norm)."""
+    """The rasterize calls of one forward on their captured inputs (as leaves where the step's needed a
+    gradient), forward + backward against fixed random output weights; returns (Σ weighted outputs,
+    gradient norm)."""
     render = importlib.import_module("unisplat.render.render")
     calls, rasterize = [], render.rasterize
 
     def capture(*args, **kwargs):
-        calls.append(([a.detach().clone() if torch.is_tensor(a) else a for a in args], kwargs))
+        calls.append(([a.detach().clone().requires_grad_(a.requires_grad) if torch.is_tensor(a) else a for a in args],
+                      kwargs))  # fmt: skip
         return rasterize(*args, **kwargs)
 
     with _patched((render, "rasterize", capture)):
@@ -172,10 +187,9 @@ def _render_work(task, batch):
     def work() -> tuple[float, float]:
         total, grads = 0.0, []
         for (args, kwargs), (w_out, w_alpha) in zip(calls, weights):
-            leaves = [a.requires_grad_() if i < 5 else a for i, a in enumerate(args)]  # Gaussian parameters
-            out, alpha, _ = rasterize(*leaves, **kwargs)
+            out, alpha, _ = rasterize(*args, **kwargs)
             value = (out * w_out).sum() + (alpha * w_alpha).sum()
-            grads += torch.autograd.grad(value, leaves[:5])
+            grads += torch.autograd.grad(value, [a for a in args if torch.is_tensor(a) and a.requires_grad])
             total += float(value.detach())
         return total, _grad_norm(grads)
 

@@ -95,10 +95,12 @@ def param_grads(params: Tensor, d_sigma: Tensor, basis: Tensor, tile_size: int) 
     return torch.stack([a * sx + b * sy, b * sx + c * sy, 0.5 * sxx, sxy, 0.5 * syy, -q0 / safe_o], dim=-1)
 
 
-def block_backward(params, cols, g_acc, t_start, r, s_after, tile_size, basis, saved=None):
+def block_backward(params, cols, g_acc, t_start, r, s_after, tile_size, basis, saved=None, geometry=True):
     """One block's backward; return (∂L/∂params [T,Kb,6], ∂L/∂cols [T,Kb,D], Σ_block w·g [T,P]).
 
     ``saved``: the forward's (α, clamps, transmittance buffer) of this block, or None to recompute them.
+    ``geometry=False``: only ∂L/∂cols is wanted (None, ∂L/∂cols, None), e.g. when only the colours carry a
+    gradient; the weights w are all it needs.
 
     With g_i = ∂L/∂out · c_i and S_i = Σ_{j>i} w_j g_j (this block and later ones, ``s_after``):
     ∂L/∂α_i = T_i g_i − (S_i + r)/(1 − α_i), r = ∂L/∂T_final · T_final; ∂L/∂σ = −∂L/∂α · α where α
@@ -111,14 +113,18 @@ def block_backward(params, cols, g_acc, t_start, r, s_after, tile_size, basis, s
         a, clamps, buf = saved  # read only here: a second backward (retain_graph) finds them unchanged
     t_excl = buf[..., :-1]
     weights = a * t_excl
+    stops = stops_in_block(buf)
+    keep = included(buf) if stops else None
+    if keep is not None:
+        weights.mul_(keep)
+    g_cols = torch.bmm(weights.transpose(1, 2), g_acc)
+    if not geometry:
+        return None, g_cols, None
     # −α where α has a gradient (clamped entries pass none to σ or o)
     neg_a_grad = torch.threshold(-a, -ALPHA_MAX, 0.0) if clamps else a.neg()
-    if stops_in_block(buf):
-        keep = included(buf)
-        weights.mul_(keep)
+    if keep is not None:
         neg_a_grad.mul_(keep)
     g = torch.bmm(g_acc, cols.transpose(1, 2))  # [T, P, Kb]: ∂L/∂out · c_i
-    g_cols = torch.bmm(weights.transpose(1, 2), g_acc)
     suffix = torch.cumsum(weights.mul_(g), dim=-1)  # inclusive prefix sums of w·g
     block_total = suffix[..., -1].clone()
     neg_s = suffix.sub_((block_total + s_after + r).unsqueeze(-1))  # −(S_i + r)

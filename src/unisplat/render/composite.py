@@ -128,18 +128,21 @@ def _forward_chunk(view: _ChunkView, tile_size: int, colors: Tensor, kept: _Kept
 
 
 def _backward_chunk(view: _ChunkView, tile_size: int, colors: Tensor, g_acc, g_t, t_final, starts, grads, basis):
-    """Accumulate one chunk's gradients (blocks last to first) into ``grads``; ``basis``: the pixel moments."""
+    """Accumulate one chunk's gradients (blocks last to first) into ``grads`` = (∂L/∂params or None when the
+    geometry needs none, ∂L/∂colours); ``basis``: the pixel moments."""
     g_params, g_colors = grads
-    r = g_t * t_final
-    s_after = torch.zeros_like(t_final)
+    geometry = g_params is not None
+    r = g_t * t_final if geometry else None
+    s_after = torch.zeros_like(t_final) if geometry else None
     for index in reversed(range(len(starts))):
         params, cols, flat, ids = view.block(index * view.chunk.block, colors)
         t_start, saved = starts[index]
         d_params, d_cols, block_total = blocks.block_backward(
-            params, cols, g_acc, t_start, r, s_after, tile_size, basis, saved
+            params, cols, g_acc, t_start, r, s_after, tile_size, basis, saved, geometry
         )
-        s_after = s_after + block_total
-        g_params.index_add_(0, flat, d_params.flatten(0, 1))  # list positions are unique (padding aside)
+        if geometry:
+            s_after = s_after + block_total
+            g_params.index_add_(0, flat, d_params.flatten(0, 1))  # list positions are unique (padding aside)
         g_colors.index_add_(0, ids, d_cols.flatten(0, 1))
 
 
@@ -203,7 +206,8 @@ class _Composite(torch.autograd.Function):
             g_t = g_t + torch.where(alpha > 1e-10, g_image[..., -1] * depth_acc * inv * inv, 0.0)
             depth_scale = grid.from_image(inv)
         g_grid, g_t_grid = grid.from_image(g_image.contiguous()), grid.from_image(g_t.contiguous())
-        g_params = torch.zeros_like(lists.params)
+        geometry = any(ctx.needs_input_grad[:3])  # else only the colours (and backgrounds) need a gradient
+        g_params = torch.zeros_like(lists.params) if geometry else None
         g_colors = torch.zeros_like(colors)
         basis = blocks.moment_basis(grid.s, colors.dtype, colors.device)
         for view, starts in zip(ctx.views, ctx.starts):
@@ -215,6 +219,8 @@ class _Composite(torch.autograd.Function):
                 view, grid.s, colors, g_acc, grid.take(g_t_grid, tiles), grid.take(t_final, tiles), starts,
                 (g_params, g_colors), basis,
             )  # fmt: skip
+        if not geometry:
+            return None, None, None, g_colors, g_bg, None, None, None, None, None, None
         g_packed = colors.new_zeros(colors.shape[0], 6)
         g_packed.index_add_(0, binning.flat_ids, g_params[:-1])
         g_means2d, g_conics, g_opac = g_packed.split([2, 3, 1], dim=-1)
