@@ -4,8 +4,9 @@ Per pixel (centre p) and Gaussian i in depth order (gsplat 1.5.3): σ = ½ dᵀ�
 α = min(0.999, o·exp(−σ)), skipped when σ < 0 or α < 1/255; T₀ = 1, w_i = α_i·T_i, T_{i+1} = T_i(1 − α_i);
 the pixel stops before the first Gaussian whose T_{i+1} would be ≤ 1e-4 (that one excluded). Outputs are
 Σ w_i c_i and T_final. Work is done on padded per-tile lists ([T tiles, P pixels, K Gaussians], see
-``blocks``) in chunks of bounded size; N-d colours go through one batched matmul. The backward recomputes
-every chunk, so its memory is bounded too: only the per-pixel transmittance at each K-block start is kept.
+``blocks``) in chunks of bounded size; N-d colours go through one batched matmul. The backward reuses the
+forward's α and transmittance of each block while they fit ``ChunkSettings.keep`` and recomputes the rest,
+so its memory stays bounded: beyond that only the per-pixel transmittance at each K-block start is kept.
 """
 
 from __future__ import annotations
