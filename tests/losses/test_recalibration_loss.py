@@ -134,3 +134,32 @@ def test_bad_shapes_raise(synthetic_clips):
     clip = synthetic_clips[0]
     with pytest.raises(ValueError, match="rendered_depth"):
         reproject(clip.points, clip.viewmats, clip.Ks, clip.depth[..., :-1], "cross")
+
+
+@pytest.mark.parametrize("mode", ["cross", "same"])
+def test_compare_without_per_pair_copies_matches_the_gathered_pairs(mode):
+    """Reprojection.compare broadcasts the source maps over the pairs ("cross", "same"); it equals comparing
+    at_source with sample pair by pair, values and gradients, and so does the generic path (mode None)."""
+    from unisplat.losses.recalibration import Reprojection
+    from unisplat.losses.semantic import cosine_distance
+
+    g = torch.Generator().manual_seed(0)
+    b, v, c, h, w = 2, 3, 5, 6, 7
+    src, dst = view_pairs(v, mode)
+    grid = torch.rand(b, src.numel(), h, w, 2, generator=g) * 2.2 - 1.1
+    valid = torch.ones(b, src.numel(), h, w, dtype=torch.bool)
+    maps = torch.randn(b, v, c, h, w, generator=g)
+    results = []
+    for pair_mode in (mode, None):
+        x = maps.clone().requires_grad_()
+        reproj = Reprojection(src=src, dst=dst, grid=grid, valid=valid, mode=pair_mode)
+        value = reproj.compare(x, x, cosine_distance)
+        value.sum().backward()
+        results.append((value.detach(), x.grad))
+    x = maps.clone().requires_grad_()
+    explicit = cosine_distance(x[:, src], Reprojection(src, dst, grid, valid).sample(x))
+    explicit.sum().backward()
+    for value, grad in results:
+        assert value.shape == (b, src.numel(), h, w)
+        torch.testing.assert_close(value, explicit.detach())
+        torch.testing.assert_close(grad, x.grad)

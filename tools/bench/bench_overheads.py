@@ -65,6 +65,10 @@ def _old_at_source(self, maps):
     return maps[:, self.src]
 
 
+def _old_compare(self, source, target, fn):
+    return fn(self.at_source(source), self.sample(target))
+
+
 @contextlib.contextmanager
 def _patched(*replacements):
     """Set (object, attribute, value) for the block, then restore."""
@@ -87,7 +91,8 @@ def _old_cosine():
 
 def _old_gather():
     reprojection = importlib.import_module("unisplat.losses.recalibration").Reprojection
-    return _patched((reprojection, "sample", _old_sample), (reprojection, "at_source", _old_at_source))
+    return _patched((reprojection, "sample", _old_sample), (reprojection, "at_source", _old_at_source),
+                    (reprojection, "compare", _old_compare))  # fmt: skip
 
 
 def _old_recompute():
@@ -126,7 +131,8 @@ def _old_geometry():
 # name -> (what changed, context manager factory that switches back to the baseline)
 CHANGES = {
     "cosine": ("L_recalib_sem / L_sem: 1 − cos as three channel sums, not F.cosine_similarity", _old_cosine),
-    "gather": ("Reprojection.sample / at_source: index_select instead of [:, idx]", _old_gather),
+    "gather": ("L_recalib: the source maps broadcast over the view pairs (Reprojection.compare) instead of a copy "
+               "per pair, and the target maps gathered by index_select instead of [:, idx]", _old_gather),
     "recompute": ("renderer backward: reuses the forward's α and transmittance (ChunkSettings.keep) instead of "
                   "recomputing them", _old_recompute),
     "views": ("renderer backward: reuses the forward's per-chunk list positions instead of building them again",

@@ -38,6 +38,7 @@ class Reprojection:
     dst: Int[Tensor, "p"]
     grid: Float[Tensor, "b p h w 2"]  # normalised grid_sample coordinates in view dst
     valid: Bool[Tensor, "b p h w"]
+    mode: RecalibMode | None = None  # how the pairs were made (:func:`view_pairs`); None: any src, dst
 
     def sample(self, maps: Float[Tensor, "b v c h w"]) -> Float[Tensor, "b p c h w"]:
         """Bilinear samples of view dst[k]'s map at the projected pixels of view src[k]."""
@@ -50,6 +51,19 @@ class Reprojection:
     def at_source(self, maps: Float[Tensor, "b v c h w"]) -> Float[Tensor, "b p c h w"]:
         """View src[k]'s own map at its own pixels."""
         return maps.index_select(1, self.src)
+
+    def compare(self, source: Float[Tensor, "b v c h w"], target: Float[Tensor, "b v c h w"], fn) -> Tensor:
+        """``fn(view src[k]'s source map, view dst[k]'s target map sampled at src[k]'s projected pixels)`` for
+        every pair, [b, p, ...]. ``fn`` works per pixel over the channel axis (−3) and broadcasts: the source
+        maps are not copied per pair ("same": they are the pairs; "cross": they broadcast over the v
+        destinations of each source, pairs being src-major)."""
+        sampled = self.sample(target)
+        v = source.shape[1]
+        if self.mode == "same":
+            return fn(source, sampled)
+        if self.mode == "cross":
+            return fn(source.unsqueeze(2), sampled.unflatten(1, (v, v))).flatten(1, 2)
+        return fn(self.at_source(source), sampled)
 
     @property
     def valid_fraction(self) -> Float[Tensor, ""]:
@@ -87,7 +101,7 @@ def reproject(
     uv, z = project(points[:, src].float(), Ks[:, dst].float(), viewmats[:, dst].float())  # [b, p, h, w, 2|·]
     grid = torch.stack([2.0 * uv[..., 0] / w - 1.0, 2.0 * uv[..., 1] / h - 1.0], dim=-1)
     in_bounds = (uv[..., 0] >= 0) & (uv[..., 0] <= w) & (uv[..., 1] >= 0) & (uv[..., 1] <= h)
-    reproj = Reprojection(src=src, dst=dst, grid=grid, valid=in_bounds)
+    reproj = Reprojection(src=src, dst=dst, grid=grid, valid=in_bounds, mode=mode)
     with torch.no_grad():
         depth_u = reproj.sample(rendered_depth.detach().float())[:, :, 0]  # D_u(q), [b, p, h, w]
         z_d = z.detach()
@@ -100,14 +114,14 @@ def recalibration_geo_from(
     reproj: Reprojection, rendered_rgb: Float[Tensor, "b v 3 h w"], images: Float[Tensor, "b v 3 h w"]
 ) -> Float[Tensor, ""]:
     """Eq. 10 over pairs: mean |I_rend^v − I^u(q)| over valid pixels (channel-mean L1)."""
-    error = (reproj.at_source(rendered_rgb).float() - reproj.sample(images.float())).abs().mean(dim=2)
+    error = reproj.compare(rendered_rgb.float(), images.float(), lambda own, seen: (own - seen).abs().mean(dim=-3))
     return masked_mean(error, reproj.valid)
 
 
 def recalibration_sem_from(reproj: Reprojection, rendered_sem: Float[Tensor, "b v c h w"]) -> Float[Tensor, ""]:
     """Eq. 11 over pairs: mean 1 − cos(F_rend^v, F_rend^u(q)) over valid pixels."""
     sem = rendered_sem.float()
-    return masked_mean(cosine_distance(reproj.at_source(sem), reproj.sample(sem)), reproj.valid)
+    return masked_mean(reproj.compare(sem, sem, cosine_distance), reproj.valid)
 
 
 def recalibration_geo(
