@@ -13,7 +13,8 @@ replaced (kept below as the baseline). Arms, timed interleaved (the order rotate
 - ``new, old <change>``: only that change switched back — its cost is this arm minus ``new``.
 
 Every arm's loss and gradient norm are printed beside its time: they must agree to float rounding. The
-minimum over repeats is printed too (under load it is the steadier of the two). A last line times the
+minimum over repeats is printed too (under load it is the steadier of the two), and each arm's peak memory
+over one more run (the rise of the process' resident set, as ``bench_train_step.py`` measures it). A last line times the
 renderer's NaN/Inf input test (``RasterSettings.check_finite``) on the rasterize inputs of one step.
 On the shared 2-core CPU the timings depend on what else runs: the load average is printed before and after.
 """
@@ -259,6 +260,12 @@ def run(config: Path, repeats: int, changes: list[str], part: str = "step") -> s
             elapsed, loss, grad_norm = timed(arm)
             times[arm].append(elapsed)
             values[arm] = (loss, grad_norm)
+    peaks = {}
+    for arm in arms:  # one more run each, for its peak memory (the rise of the resident set on CPU)
+        result: dict = {}
+        with bench.peak_memory(torch.device("cpu"), result):
+            timed(arm)
+        peaks[arm] = result["peak_mb"]
     check = _finite_check_cost(task, batch, repeats)
     load_after = os.getloadavg()
     med = {arm: statistics.median(t) for arm, t in times.items()}
@@ -271,13 +278,13 @@ def run(config: Path, repeats: int, changes: list[str], part: str = "step") -> s
     ]
     lines += [f"- {name}: {CHANGES[name][0]}" for name in changes]
     best = {arm: min(t) for arm, t in times.items()}
-    lines += ["", "| arm | median s | old / arm | arm − new (s) | min s | old / arm (min) | value | grad norm |",
-              "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines += ["", "| arm | median s | old / arm | arm − new (s) | min s | old / arm (min) | peak MB | value | grad norm |",
+              "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for arm in arms:
         loss, grad_norm = values[arm]
         lines.append(
             f"| {arm} | {med[arm]:.4f} | {med['old'] / med[arm]:.3f}× | {med[arm] - med['new']:+.4f} | "
-            f"{best[arm]:.4f} | {best['old'] / best[arm]:.3f}× | {loss:.7g} | {grad_norm:.7g} |"
+            f"{best[arm]:.4f} | {best['old'] / best[arm]:.3f}× | {peaks[arm]:.0f} | {loss:.7g} | {grad_norm:.7g} |"
         )
     lines += ["", f"RasterSettings.check_finite (on in every config): the NaN/Inf test of the {check[2]} rasterize calls "
               f"of one step costs {1e3 * check[0]:.2f} ms = {100 * check[0] / med['new']:.2f}% of the timed part "
