@@ -103,9 +103,13 @@ class UniSplat(nn.Module):
             cover the views; with a learnable-looking background (``context_mean``) the tiny model otherwise turns
             its Gaussians transparent (context α 0.36 after 300 steps) and blends with it.
         compile_blocks: compile every transformer block (encoder, decoder) with ``torch.compile`` (inductor,
-            on first use; weights and state-dict keys unchanged). Off by default: on the shared 2-core CPU
-            the first compiled step of the tiny config did not finish within 20 min (load ~14), so it cannot
-            pay there (``tools/bench/bench_compile.py``); meant for GPU runs.
+            on first use; weights and state-dict keys unchanged). Off by default, since it does not pay on CPU:
+            ``tools/bench/bench_compile.py`` on the tiny config (batch 4×2×64², 2-core CPU, 1 thread, load
+            2.2–3.0, torch 2.14.1), three runs: the first training step takes 48 s with a cold inductor cache
+            (~26 s of it waiting on the C++ compile, ~16 s code generation; eager 1.1 s) and 4.5 s with a warm
+            one, the first eval forward 7–9 s (warm 2.2 s); after that the training step is 0.98–1.04× as fast
+            as eager and the eval forward 1.01–1.07× (the blocks are a small part of a step dominated by the
+            renderer), so a 300-step tiny run is 0.82–0.86× as fast cold and 0.99× warm. Not measured on a GPU.
     """
 
     #: The text encoder matching the semantics it was trained on (:mod:`unisplat.text.record`), set by
