@@ -17,7 +17,19 @@
 # - lambda_pose 50 (paper 10): val 25.2° → 23.6°; a 10-minute run reaches 23.2° (identity pose: 29.9°).
 # - enc/dec mask ratio 0.25 (paper 0.5/0.5): the decoder then sees 56% of the patches instead of 25%;
 #   val context PSNR 13.7 → 14.6 dB (the masking and its geometry-aware decoder mask stay on).
-# Tried and rejected (issue 23, `unisplat verdict` on all 29 val scenes, 200 steps with total_steps 200, 1 thread,
+# - background context_mean, train_background black (issue 23; `unisplat verdict` on the 29 val scenes after 300
+#   steps, seeds 0/1/2, 1 thread): target PSNR 13.2/13.3/13.1 → 14.1/14.2/14.1 dB (baseline 12.9), context unchanged
+#   (15.1/15.0/15.1; baseline 13.0), 6–7 → 7–8 of 10 clear wins. The training renders cover the views (α 1.00) but a
+#   target view sees 7% of its pixels uncovered on average (α 0.93), which rendered black; the mean input colour now
+#   fills them. The mean colour behind the training renders instead made the Gaussians transparent (context α 0.36,
+#   13.5 dB); a random colour per scene there: 14.7 / 13.8 dB (seed 0).
+# Tried and rejected (issue 23, seed 0 unless stated; context / target PSNR, C_final rotation median; this config
+# at seed 0: 15.1 / 14.1 dB, 13.7°): rgb_shortcut with a random training background 15.4 / 14.0 dB, 11.6° but seeds
+# 1/2 14.0 / 13.6 and 14.4 / 13.9 dB (mean context −0.5 dB); on top of that variant: lambda_rgb 3 15.1 / 13.6, 16.6°;
+# lambda_pose 150 15.0 / 14.1, 14.2°; G_app init_scale_ratio 0.4 15.5 / 13.9; context_gap [2, 3] (the val pairs'
+# spread) 14.9 / 13.8, 14.6°. Photometric gradients kept off the cameras (black background throughout): 14.9 / 13.2 dB,
+# 15.4° against 15.1 / 13.2 dB, 13.7° with them (they help the pose).
+# Also rejected (issue 23, `unisplat verdict` on all 29 val scenes, 200 steps with total_steps 200, 1 thread,
 # load ~14): lr 2e-3 vs 1e-3 — context PSNR 13.9 vs 14.2 dB, target 12.3 vs 12.6 dB, C_final rotation median
 # 17.7° vs 16.7° (mean 26.6° vs 26.7°); worse at every logged val step (13.59 vs 13.89 dB at step 127), so lr stays 1e-3.
 seed_everything: 0
@@ -99,6 +111,8 @@ model:
         coarse_to_fine: true
         teacher_sem_dim: 64
         init_depth: 2.0
+        background: context_mean  # behind renders: the input views' mean colour (header) ...
+        train_background: black   # ... but black behind the training renders (header)
     objective:
       class_path: unisplat.losses.UniSplatObjective
       init_args:

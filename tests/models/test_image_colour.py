@@ -100,21 +100,22 @@ def test_model_renders_the_context_mean_behind_the_gaussians_also_at_target_view
 @pytest.mark.parametrize("coarse_to_fine", [True, False])
 def test_model_with_the_shortcut_trains_every_part_and_round_trips_its_config(coarse_to_fine):
     batch = tiny_batch()
-    model = tiny_model(rgb_shortcut=True, background="context_mean", coarse_to_fine=coarse_to_fine).train()
+    model = tiny_model(rgb_shortcut=True, background="context_mean", train_background="random",
+                       coarse_to_fine=coarse_to_fine).train()
     out = model(batch.images, mask_seed=0)
     (out.render_rgb - batch.images).abs().mean().backward()
     rgb_heads = [model.gaussian_app] if coarse_to_fine else [model.gaussian_anchor]
     for head in rgb_heads:
         assert all(p.grad is not None for p in head.parameters())
     rebuilt = type(model).from_config(model.config)
-    assert rebuilt.rgb_shortcut and rebuilt.background == "context_mean"
+    assert rebuilt.rgb_shortcut and rebuilt.background == "context_mean" and rebuilt.train_background == "random"
     with pytest.raises(ValueError, match="background"):
         tiny_model(background="white")
 
 
 def test_random_training_background_is_drawn_per_scene_in_training_and_context_mean_in_eval():
     batch = tiny_batch()
-    model = tiny_model(background="context_mean", random_train_background=True).train()
+    model = tiny_model(background="context_mean", train_background="random").train()
     first, again = model(batch.images, mask_seed=3), model(batch.images, mask_seed=3)
     other = model(batch.images, mask_seed=4)
     assert first.rgb_background.shape == (2, 3) and bool(((first.rgb_background >= 0) & (first.rgb_background <= 1)).all())
@@ -124,3 +125,20 @@ def test_random_training_background_is_drawn_per_scene_in_training_and_context_m
     with torch.no_grad():
         evaluated = model.eval()(batch.images)
     torch.testing.assert_close(evaluated.rgb_background, context_mean_background(batch.images))
+
+
+def test_black_training_background_renders_like_the_black_model_and_context_mean_in_eval():
+    """``train_background="black"``: training passes equal a black-background model's, eval passes put the context
+    mean behind the renders."""
+    batch = tiny_batch()
+    model = tiny_model(background="context_mean", train_background="black")
+    black = tiny_model(background="black")
+    black.load_state_dict(model.state_dict())
+    model.train(), black.train()
+    out, ref = model(batch.images, mask_seed=0), black(batch.images, mask_seed=0)
+    assert out.rgb_background is None
+    torch.testing.assert_close(out.render_rgb, ref.render_rgb)
+    with torch.no_grad():
+        assert model.eval()(batch.images).rgb_background is not None
+    with pytest.raises(ValueError, match="train_background"):
+        tiny_model(train_background="white")

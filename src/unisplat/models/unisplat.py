@@ -97,11 +97,12 @@ class UniSplat(nn.Module):
             (:func:`~unisplat.models.image_colour.image_shortcut`; the image input of pixelSplat/MVSplat/NoPoSplat's
             Gaussian heads). False = the paper's θ alone.
         background: colour behind the Gaussians in every RGB render: ``black`` (0) or ``context_mean`` (the mean
-            colour of the scene's input views, also behind target-view renders).
-        random_train_background: in training mode every scene's renders get a uniformly random background colour
-            instead (drawn with the mask seed when one is given), so the photometric loss accepts only Gaussians that
-            cover the views; with a learnable-looking background (``context_mean``) the tiny model otherwise turns
-            its Gaussians transparent (context α 0.36 after 300 steps) and blends with it.
+            colour of the scene's input views), also behind target-view renders (:meth:`render_views`).
+        train_background: the background of training-mode passes instead: ``black``, ``random`` (a uniformly random
+            colour per scene, drawn with the mask seed when one is given) or None (= ``background``). Behind the
+            training renders ``context_mean`` is a colour the Gaussians can blend with: the tiny model turned them
+            transparent (context α 0.36 after 300 steps); ``black`` or ``random`` make the photometric loss accept
+            only Gaussians that cover the views, and ``context_mean`` then fills what a new view sees uncovered.
         compile_blocks: compile every transformer block (encoder, decoder) with ``torch.compile`` (inductor,
             on first use; weights and state-dict keys unchanged). Off by default, since it does not pay on CPU:
             ``tools/bench/bench_compile.py`` on the tiny config (batch 4×2×64², 2-core CPU, 1 thread, load
@@ -140,7 +141,7 @@ class UniSplat(nn.Module):
         init_depth: float = 2.5,
         rgb_shortcut: bool = False,
         background: str = "black",
-        random_train_background: bool = False,
+        train_background: str | None = None,
         compile_blocks: bool = False,
     ) -> None:
         super().__init__()
@@ -150,6 +151,10 @@ class UniSplat(nn.Module):
             raise ValueError(f"UniSplat: dec_mask must be one of {DECODER_MASKS}, got {dec_mask!r}")
         if background not in BACKGROUNDS:
             raise ValueError(f"UniSplat: background must be one of {BACKGROUNDS}, got {background!r}")
+        if train_background not in (None, *BACKGROUNDS, "random"):
+            raise ValueError(
+                f"UniSplat: train_background must be None or one of {(*BACKGROUNDS, 'random')}, got {train_background!r}"
+            )
         if init_depth <= 0:
             raise ValueError(f"UniSplat: init_depth must be > 0, got {init_depth}")
         self.image_size = (int(image_size[0]), int(image_size[1]))
@@ -158,7 +163,7 @@ class UniSplat(nn.Module):
         self.coarse_to_fine, self.local_gaussian_skip = bool(coarse_to_fine), bool(local_gaussian_skip)
         self.teacher_sem_dim, self.init_depth = int(teacher_sem_dim), float(init_depth)
         self.rgb_shortcut, self.background = bool(rgb_shortcut), background
-        self.random_train_background = bool(random_train_background)
+        self.train_background = train_background
         self._supplied: dict[str, int] = {}
         self.encoder = self._part("encoder", ENCODERS, encoder, self.image_size)
         self.patch_size, self.gaussian_grid = self.encoder.patch_size, self.encoder.gaussian_grid
@@ -213,7 +218,7 @@ class UniSplat(nn.Module):
             "dec_mask": self.dec_mask, "dec_mask_ratio": self.dec_mask_ratio, "coarse_to_fine": self.coarse_to_fine,
             "local_gaussian_skip": self.local_gaussian_skip, "teacher_sem_dim": self.teacher_sem_dim,
             "init_depth": self.init_depth, "rgb_shortcut": self.rgb_shortcut, "background": self.background,
-            "random_train_background": self.random_train_background,
+            "train_background": self.train_background,
             "compile_blocks": self.compile_blocks, "view_flow": None,
         }  # fmt: skip
         args = {**plain(knobs), **parts, "renderer": part_tree(self.renderer)}
@@ -296,12 +301,13 @@ class UniSplat(nn.Module):
         )
 
     def render_background(self, images: Float[Tensor, "b v 3 h w"], mask_seed: int | None) -> Tensor | None:
-        """The [b, 3] colour behind this pass's RGB renders (None = black): random per scene in training with
-        ``random_train_background``, else the ``background`` setting."""
-        if self.training and self.random_train_background:
+        """The [b, 3] colour behind this pass's RGB renders (None = black): ``train_background`` in training mode
+        when set, else ``background``."""
+        kind = self.train_background if self.training and self.train_background is not None else self.background
+        if kind == "random":
             colour = torch.rand(images.shape[0], 3, generator=mask_generator(None if mask_seed is None else mask_seed + 1))
             return colour.to(images.device)
-        return context_mean_background(images) if self.background == "context_mean" else None
+        return context_mean_background(images) if kind == "context_mean" else None
 
     def local_gaussian_tokens(self, dec: DecoderOutput) -> Float[Tensor, "b v g c"]:
         """The decoder's Gaussian tokens, plus (``local_gaussian_skip``) the mean decoder patch token over each
