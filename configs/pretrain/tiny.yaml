@@ -1,7 +1,7 @@
 # UniSplat tiny CPU pretraining (DESIGN §5 "Tiny CPU configuration"):
 # 64² images, 2 context views, patch 8, width 96, 2 + 2 alternating encoder blocks, 2 decoder blocks,
-# N_g = 64 (8×8), K_s = K_a = 4, batch 4, λ_LPIPS = 0. About 0.75 s per step on 2 idle cores; 300 steps
-# (capped at 5.5 minutes). The synthetic set is generated under data/synth on first use.
+# N_g = 64 (8×8), K_s = K_a = 4, batch 4, λ_LPIPS = 0. 420 steps (capped at 5.5 minutes; the step time on 2 idle
+# cores is in the issue 22/23 closing notes). The synthetic set is generated under data/synth on first use.
 #   unisplat fit --config configs/pretrain/tiny.yaml
 # Settings that make this budget learn (the paper config keeps the DESIGN defaults). "val" below = 8 validation
 # scenes after 300 steps, each setting added in turn; 10-minute numbers: tools/bench/learning_report.py (29 scenes):
@@ -23,6 +23,9 @@
 #   target view sees 7% of its pixels uncovered on average (α 0.93), which rendered black; the mean input colour now
 #   fills them. The mean colour behind the training renders instead made the Gaussians transparent (context α 0.36,
 #   13.5 dB); a random colour per scene there: 14.7 / 13.8 dB (seed 0).
+# - 420 steps instead of 300 (issue 23; the issue-22 overhead removal made the step 1.23× faster, so the demo keeps its
+#   budget): seeds 0/1, C_final rotation median 13.7/14.6° → 11.7/13.5°, mean 24.7/25.2° → 23.4/24.8°; PSNR unchanged
+#   within 0.2 dB (context 15.1/15.0 → 14.9/15.1, target 14.1/14.2 → 14.1/14.3 dB).
 # Tried and rejected (issue 23, seed 0 unless stated; context / target PSNR, C_final rotation median; this config
 # at seed 0: 15.1 / 14.1 dB, 13.7°): rgb_shortcut with a random training background 15.4 / 14.0 dB, 11.6° but seeds
 # 1/2 14.0 / 13.6 and 14.4 / 13.9 dB (mean context −0.5 dB); on top of that variant: lambda_rgb 3 15.1 / 13.6, 16.6°;
@@ -37,7 +40,7 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_steps: 300
+  max_steps: 420
   max_time: "00:00:05:30"
   limit_val_batches: 2
   log_every_n_steps: 10
@@ -123,7 +126,7 @@ model:
     lr: 1.0e-3
     weight_decay: 0.05
     warmup_steps: 20
-    total_steps: 300
+    total_steps: 420
     min_lr_ratio: 0.05
 data:
   class_path: unisplat.data.datamodule.MultiViewDataModule
