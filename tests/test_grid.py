@@ -12,7 +12,16 @@ from pathlib import Path
 import pytest
 import yaml
 
-from unisplat.grid import last_logged_metrics, logger_dir_args, main, mean_std, result_value, summary_table
+from unisplat.grid import (
+    difference,
+    last_logged_metrics,
+    logger_dir_args,
+    main,
+    mean_std,
+    reference_table,
+    result_value,
+    summary_table,
+)
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 TINY = CONFIGS / "pretrain" / "tiny.yaml"
@@ -154,6 +163,11 @@ def test_seeded_runs_have_their_own_directories_resume_per_seed_and_read_the_ste
     shutil.rmtree(tmp_path / "grid" / "cell" / "seed_1" / "version_0")
     main(args)  # resumes per (cell, seed): only seed 1 runs again
     assert [c[-1] for c in calls[2:]] == ["--seed_everything=1"]
+    with pytest.raises(SystemExit, match="--reference 'full' is not one of the cells"):
+        main([*args, "--reference", "full"])  # refused before anything runs
+    assert len(calls) == 3
+    main([*args, "--reference", "cell"])  # all done: the table of differences is written (no other cell: no rows)
+    assert "Against `cell`" in (tmp_path / "grid" / "grid.md").read_text() and len(calls) == 3
 
 
 @pytest.mark.slow
@@ -177,3 +191,25 @@ def test_seeded_cells_run_into_their_own_directories_and_a_time_cap_is_recorded(
     main(args)  # only the seed without done.json runs again
     assert (tmp_path / "grid" / "wo_sem" / "seed_1" / "done.json").stat().st_mtime == stamp
     assert (tmp_path / "grid" / "wo_sem" / "seed_0" / "done.json").is_file()
+
+
+def test_reference_table_marks_differences_beyond_twice_their_standard_error():
+    """Known seeds: Δ and Welch's SE by hand; a gap beyond 2 SE is worse or better by the column's direction,
+    one within it is ≈, a single seed has no spread to judge, and an unknown reference is refused."""
+    def rec(name, seed, psnr, rel):
+        return {"name": name, "seed": seed, "returncode": 0, "error": None, "metrics": {},
+                "results": {"target": {"nvs": {"psnr": psnr}}, "depth": {"rel": rel}}}
+    records = [rec("full", 0, 14.0, 26.0), rec("full", 1, 14.2, 27.0), rec("full", 2, 14.4, 28.0),
+               rec("wo_a", 0, 13.0, 44.0), rec("wo_a", 1, 13.2, 46.0), rec("wo_a", 2, 13.4, 48.0),
+               rec("wo_b", 0, 14.1, 20.0), rec("wo_b", 1, 14.3, 21.0), rec("wo_b", 2, 14.5, 22.0),
+               rec("wo_c", 0, 15.0, 27.0)]
+    table = reference_table(records, [], ["target.nvs.psnr", "depth.rel"], "full", lower_is_better=["depth.rel"])
+    # psnr: Δ = -1.0, SE = sqrt(0.04/3 + 0.04/3) = 0.163; rel: Δ = +19, SE = sqrt(1/3 + 4/3) = 1.29
+    assert "| wo_a | -1 ± 0.16 worse | +19 ± 1.3 worse |" in table
+    # psnr: Δ = +0.1 within 2 SE; rel: Δ = -6 with SE 0.82, lower is better
+    assert "| wo_b | +0.1 ± 0.16 ≈ | -6 ± 0.82 better |" in table
+    assert "| wo_c | +0.8 (one seed) | +0 (one seed) |" in table
+    assert "| full |" not in table
+    assert difference([], [1.0]) == "–"
+    with pytest.raises(SystemExit, match="--reference 'nope' is not a cell"):
+        reference_table(records, [], ["depth.rel"], "nope")

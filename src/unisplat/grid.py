@@ -11,7 +11,9 @@ fit succeeded, left a checkpoint inside its directory and (with ``--eval-config`
 With ``--seeds N`` (N > 1) every cell runs N times, ``--seed_everything=k`` for k = 0..N-1, each into
 ``OUT/<name>/seed_<k>`` (resumable per cell and seed), and the table shows mean ± std over the seeds that
 succeeded. Cells are compared at equal steps: a run whose fit stopped before ``trainer.max_steps`` (the
-``max_time`` cap) is flagged ``time-capped`` in its record and in the table.
+``max_time`` cap) is flagged ``time-capped`` in its record and in the table. ``--reference CELL`` adds a table
+of every other cell's difference from that one, with its standard error over the seeds and whether it is beyond
+twice that (worse / better) or within it (≈) — which of an ablation's directions the seeds can tell apart.
 """
 
 from __future__ import annotations
@@ -35,6 +37,8 @@ from unisplat.files import write_text_atomic
 # evaluation numbers shown by default (dotted keys into results.json; a list index picks AUC@5°)
 EVAL_COLUMNS = ("target.nvs.psnr", "target.nvs.ssim", "source.ovss.miou", "target.ovss.miou",
                 "source.depth.rendered.rel", "pose.C_final.overall.auc.0")  # fmt: skip
+# columns where a lower value is better (the rest: higher is better), for --reference
+LOWER_IS_BETTER = ("train/loss/total", "val/loss/total", "source.depth.rendered.rel")
 
 
 def last_logged_metrics(run_dir: Path) -> dict[str, float]:
@@ -242,6 +246,57 @@ def summary_table(records: list[dict], keys: Sequence[str], eval_keys: Sequence[
     return "\n".join(lines)
 
 
+def _column(runs: list[dict], key: str, logged: bool) -> list[float]:
+    values = [r["metrics"].get(key) if logged else result_value(r.get("results"), key) for r in runs if _ok(r)]
+    return [float(v) for v in values if isinstance(v, (int, float)) and v == v]
+
+
+def difference(reference: Sequence[float], values: Sequence[float], lower_is_better: bool = False) -> str:
+    """``Δ ± SE verdict`` of a cell's seeds against the reference cell's: Δ = mean(values) − mean(reference),
+    SE = sqrt(s_ref²/n_ref + s²/n) (Welch, sample stds); the verdict is ``worse`` / ``better`` when |Δ| > 2 SE
+    (the direction of "better" given by ``lower_is_better``), ``≈`` within it, and ``one seed`` when either side
+    has fewer than two runs (no spread to judge against). ``–`` when either side has no value."""
+    if not reference or not values:
+        return "–"
+    delta = sum(values) / len(values) - sum(reference) / len(reference)
+    if len(reference) < 2 or len(values) < 2:
+        return f"{delta:+.3g} (one seed)"
+
+    def var(v: Sequence[float]) -> float:
+        m = sum(v) / len(v)
+        return sum((x - m) ** 2 for x in v) / (len(v) - 1)
+
+    se = math.sqrt(var(reference) / len(reference) + var(values) / len(values))
+    if abs(delta) <= 2 * se:
+        verdict = "≈"
+    else:
+        verdict = "better" if (delta < 0) == lower_is_better else "worse"
+    return f"{delta:+.3g} ± {se:.2g} {verdict}"
+
+
+def reference_table(records: list[dict], keys: Sequence[str], eval_keys: Sequence[str], reference: str,
+                    lower_is_better: Sequence[str] = LOWER_IS_BETTER) -> str:
+    """Markdown table: every other cell against ``reference`` (e.g. the full model of an ablation grid), one
+    column per metric, each entry :func:`difference` of the two cells' seeds."""
+    cells: dict[str, list[dict]] = {}
+    for r in records:
+        cells.setdefault(r["name"], []).append(r)
+    if reference not in cells:
+        raise SystemExit(f"unisplat grid: --reference {reference!r} is not a cell of this grid ({sorted(cells)})")
+    columns = [(k, True) for k in keys] + [(k, False) for k in eval_keys]
+    lines = [f"Against `{reference}`: Δ = cell − {reference} (± SE of Δ over seeds); worse / better when |Δ| > 2 SE, "
+             "≈ within.", "",
+             "| run | " + " | ".join(k for k, _ in columns) + " |", "|" + "---|" * (len(columns) + 1)]
+    ref = cells[reference]
+    for name, runs in cells.items():
+        if name == reference:
+            continue
+        entries = [difference(_column(ref, k, logged), _column(runs, k, logged), k in lower_is_better)
+                   for k, logged in columns]
+        lines.append(f"| {name} | " + " | ".join(entries) + " |")
+    return "\n".join(lines)
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="unisplat grid", description=__doc__.split("\n")[0])
     parser.add_argument("--base", action="append", required=True, help="base config(s), stacked in order")
@@ -257,6 +312,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--seeds", type=int, default=1,
                         help="runs per cell (default 1: the config's seed, in OUT/<cell>); N > 1 runs "
                              "--seed_everything=0..N-1 into OUT/<cell>/seed_<k> and the table shows mean ± std")
+    parser.add_argument("--reference",
+                        help="a cell to compare every other cell against (e.g. full): a second table of differences "
+                             "in mean with their standard error, marked worse / better beyond 2 SE")
+    parser.add_argument("--lower-is-better", nargs="*", default=list(LOWER_IS_BETTER),
+                        help="columns where lower is better, for --reference's worse / better "
+                             f"(default {' '.join(LOWER_IS_BETTER)})")
     parser.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     args, extra = parser.parse_known_args(argv)
     out = Path(args.out)
@@ -266,6 +327,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     missing = [p for p in [*args.base, *args.overrides] if not Path(p).is_file()]
     if missing:
         raise SystemExit(f"unisplat grid: config file(s) not found: {missing}")
+    if args.reference is not None and args.reference not in names:
+        raise SystemExit(f"unisplat grid: --reference {args.reference!r} is not one of the cells {names}")
     if args.seeds < 1:
         raise SystemExit(f"unisplat grid: --seeds must be at least 1, got {args.seeds}")
     seeds: list[int | None] = [None] if args.seeds == 1 else list(range(args.seeds))
@@ -288,7 +351,10 @@ def main(argv: Sequence[str] | None = None) -> None:
             r = records[-1]
             capped = " — time-capped at step {global_step} of {max_steps}".format(**r) if r.get("time_capped") else ""
             print(f"[grid] {label}: {r.get('error') or 'ok'} (fit {r['fit_seconds']} s){capped}", flush=True)
-    table = summary_table(records, args.metrics, args.eval_columns if args.eval_config else ())
+    eval_columns = args.eval_columns if args.eval_config else ()
+    table = summary_table(records, args.metrics, eval_columns)
+    if args.reference:
+        table += "\n\n" + reference_table(records, args.metrics, eval_columns, args.reference, args.lower_is_better)
     write_text_atomic(out / "grid.json", json.dumps(records, indent=2))
     write_text_atomic(out / "grid.md", table + "\n")
     print(table)
