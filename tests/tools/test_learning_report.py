@@ -1,7 +1,6 @@
 """The learning report (tools/bench/learning_report.py): its baselines against numbers computed straight from the
 shards with numpy, the 'clearly better' rule, the curve helpers, and one scoring of a 2-step checkpoint."""
 
-import importlib.util
 import json
 import math
 from pathlib import Path
@@ -17,16 +16,11 @@ from unisplat.tasks import PretrainTask
 
 from models.tiny import tiny_model
 
-SCRIPT = Path(__file__).resolve().parents[2] / "tools" / "bench" / "learning_report.py"
 
 
 @pytest.fixture(scope="module")
-def report():
-    """The script as a module (it is a tool, not part of the package)."""
-    spec = importlib.util.spec_from_file_location("learning_report", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def report(tool_loader):
+    return tool_loader("learning_report")
 
 
 @pytest.fixture(scope="module")

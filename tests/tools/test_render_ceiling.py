@@ -1,7 +1,6 @@
 """tools/bench/render_ceiling.py: its true geometry lands where the other view sees it, its fit recovers the
 context views at the true cameras but not at one camera, and its model rows reproduce the model's own render."""
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -17,15 +16,11 @@ from unisplat.tasks.baselines import eval_datamodule
 
 from models.tiny import tiny_model
 
-SCRIPT = Path(__file__).resolve().parents[2] / "tools" / "bench" / "render_ceiling.py"
 
 
 @pytest.fixture(scope="module")
-def tool():
-    spec = importlib.util.spec_from_file_location("render_ceiling", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def tool(tool_loader):
+    return tool_loader("render_ceiling")
 
 
 @pytest.fixture(scope="module")
