@@ -91,6 +91,22 @@ def test_paper_config_is_the_paper_model():
     assert cli.datamodule.n_context == 2 and cli.datamodule.n_context_max == 8
 
 
+def test_paper_data_mix_config_keeps_the_paper_model_objective_and_trainer():
+    """paper_scannet_mix.yaml is paper_vitl.yaml with its data mixed (its header says so): the model section,
+    the objective and the trainer (but its run directory) are the same YAML, so a change to one must reach both."""
+    vitl = yaml.safe_load((CONFIGS / "pretrain" / "paper_vitl.yaml").read_text())
+    mix = yaml.safe_load((CONFIGS / "pretrain" / "paper_scannet_mix.yaml").read_text())
+    assert mix["model"] == vitl["model"]
+    assert mix["seed_everything"] == vitl["seed_everything"]
+    run_dir = ("default_root_dir", "logger")
+    assert {k: v for k, v in mix["trainer"].items() if k not in run_dir} == {
+        k: v for k, v in vitl["trainer"].items() if k not in run_dir}
+    assert mix["trainer"]["logger"]["class_path"] == vitl["trainer"]["logger"]["class_path"]
+    other = {k: v for k, v in mix["data"]["init_args"].items() if k not in ("root", "train_mix")}
+    assert other == {k: v for k, v in vitl["data"]["init_args"].items() if k not in ("root", "train_mix")}
+    assert set(mix["data"]["init_args"]["train_mix"]) == {"data/scannet", "data/scannetpp"}
+
+
 def test_yaml_picks_the_renderer_and_its_settings(tmp_path):
     override = tmp_path / "renderer.yaml"
     override.write_text(yaml.safe_dump({"model": {"init_args": {"model": {"init_args": {"renderer": {
