@@ -32,6 +32,7 @@ from typing import Any, Sequence
 
 import yaml
 
+from unisplat import dotted
 from unisplat.files import write_text_atomic
 
 # evaluation numbers shown by default (dotted keys into results.json; a list index picks AUC@5°)
@@ -189,16 +190,9 @@ def evaluate(run_dir: Path, ckpt: Path, eval_config: str, extra: Sequence[str]) 
 
 
 def result_value(results: Any, key: str) -> Any:
-    """The value at a dotted ``key`` of results.json (integers index lists); None when absent."""
-    node = results
-    for part in key.split("."):
-        if isinstance(node, list) and part.isdigit() and int(part) < len(node):
-            node = node[int(part)]
-        elif isinstance(node, dict) and part in node:
-            node = node[part]
-        else:
-            return None
-    return node
+    """The value at a dotted ``key`` of results.json (integers index lists, :func:`unisplat.dotted.lookup`);
+    None when absent."""
+    return dotted.get(results, key)
 
 
 def mean_std(values: Sequence[float]) -> str:

@@ -41,6 +41,7 @@ from typing import Any
 
 import torch
 
+from unisplat import dotted
 from unisplat.cli import main as cli_main
 from unisplat.data.shards import read_index
 from unisplat.files import write_text_atomic
@@ -53,14 +54,6 @@ PRETRAIN_CONFIG = ROOT / "configs" / "pretrain" / "tiny.yaml"
 TASKS = ("depth", "probe_depth", "nvs", "ovss", "probe_seg", "pose")
 INITS = ("pretrained", "random")
 SMALLEST = {"train": 4, "val": 1, "test": 4}
-
-
-def _get(tree: Any, path: str) -> Any:
-    for key in path.split("."):
-        if not isinstance(tree, dict) or key not in tree:
-            return None
-        tree = tree[key]
-    return tree
 
 
 # metric label, path in results.json, higher is better, baseline key (in the baselines dict) or None
@@ -176,8 +169,8 @@ def table(cells: dict[str, dict[str, list[dict[str, Any]]]], base: dict[str, Any
     rows = []
     for task, by_init in cells.items():
         for label, path, higher, base_key in METRICS[task]:
-            pre = summarise([_get(r, path) for r in by_init["pretrained"]])
-            rand = summarise([_get(r, path) for r in by_init["random"]])
+            pre = summarise([dotted.get(r, path) for r in by_init["pretrained"]])
+            rand = summarise([dotted.get(r, path) for r in by_init["random"]])
             rows.append({
                 "task": task, "metric": label, "pretrained": pre, "random": rand,
                 "baseline": base.get(base_key) if base_key else None, "verdict": verdict(pre, rand, higher),

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from unisplat.dotted import lookup
 from unisplat.files import write_text_atomic
 from unisplat.overlap import OVERLAP_TAGS
 
@@ -67,18 +68,6 @@ def write_results(out_dir: str | os.PathLike, results: Mapping[str, Any], markdo
     write_text_atomic(json_path, text)
     write_text_atomic(md_path, markdown if markdown.endswith("\n") else markdown + "\n")
     return json_path, md_path
-
-
-def lookup(row: Mapping[str, Any], key: str) -> Any:
-    """The value at a dotted ``key`` of a nested (or flat) row; raises ``KeyError`` when absent."""
-    if key in row:
-        return row[key]
-    node: Any = row
-    for part in key.split("."):
-        if not isinstance(node, Mapping) or part not in node:
-            raise KeyError(key)
-        node = node[part]
-    return node
 
 
 def format_cell(row: Mapping[str, Any], key: str, decimals: int, suffix: str = "") -> str:
