@@ -205,11 +205,13 @@ def test_reference_table_marks_differences_beyond_twice_their_standard_error():
                rec("wo_c", 0, 15.0, 27.0)]
     table = reference_table(records, [], ["target.nvs.psnr", "depth.rel"], "full", lower_is_better=["depth.rel"])
     # psnr: Δ = -1.0, SE = sqrt(0.04/3 + 0.04/3) = 0.163; rel: Δ = +19, SE = sqrt(1/3 + 4/3) = 1.29
-    assert "| wo_a | -1 ± 0.16 worse | +19 ± 1.3 worse |" in table
+    assert "| wo_a | -1.00 ± 0.16 worse | +19.0 ± 1.3 worse |" in table
     # psnr: Δ = +0.1 within 2 SE; rel: Δ = -6 with SE 0.82, lower is better
-    assert "| wo_b | +0.1 ± 0.16 ≈ | -6 ± 0.82 better |" in table
+    assert "| wo_b | +0.10 ± 0.16 ≈ | -6.00 ± 0.82 better |" in table
     assert "| wo_c | +0.8 (one seed) | +0 (one seed) |" in table
     assert "| full |" not in table
     assert difference([], [1.0]) == "–"
+    assert difference([1.0, 1.0], [1.0, 1.0]) == "+0 ± 0 ≈" and difference([1.0, 1.0], [2.0, 2.0]) == "+1 ± 0 better"
+    assert difference([0.14, 0.15, 0.16], [0.1401, 0.1501, 0.1601]) == "+0.0001 ± 0.0082 ≈"
     with pytest.raises(SystemExit, match="--reference 'nope' is not a cell"):
         reference_table(records, [], ["depth.rel"], "nope")

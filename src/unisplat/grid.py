@@ -265,7 +265,10 @@ def difference(reference: Sequence[float], values: Sequence[float], lower_is_bet
         verdict = "≈"
     else:
         verdict = "better" if (delta < 0) == lower_is_better else "worse"
-    return f"{delta:+.3g} ± {se:.2g} {verdict}"
+    if se == 0:
+        return f"{delta:+.3g} ± 0 {verdict}"
+    decimals = max(0, 1 - math.floor(math.log10(se)))  # Δ to the SE's second significant digit
+    return f"{delta:+.{decimals}f} ± {se:.{decimals}f} {verdict}"
 
 
 def reference_table(records: list[dict], keys: Sequence[str], eval_keys: Sequence[str], reference: str,
