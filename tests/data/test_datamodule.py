@@ -9,13 +9,14 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from conftest import plane_sample, write_set
 
 from unisplat.data.datamodule import ClipStream, MultiViewDataModule
 from unisplat.data.schema import SampleError
-from unisplat.data.shards import write_evaluation_index
+from unisplat.data.shards import ShardWriter, update_index, write_evaluation_index
 from unisplat.data.views import IndexViewSampler
 from unisplat.types import Batch
 
@@ -146,6 +147,27 @@ def test_bad_shards_fail_clearly_or_are_skipped_and_counted(tmp_path):
     keys = _keys(dm.train_dataloader())
     assert len(keys) == 6 and set(keys) <= {"t_0", "t_1", "t_2"}
     assert dm.skipped["train"] >= 1
+
+
+@pytest.mark.parametrize("split", ["train", "val"])
+def test_occupancy_labels_are_checked_against_the_sets_occupancy_classes(tmp_path, split):
+    """A label within the 284 box classes but above the set's 80 occupancy classes is refused, naming the shard."""
+    samples = [plane_sample(f"s_{i}", seed=i) for i in range(2)]
+    samples[1]["occ"] = np.array([[1, 2, 3, 80], [0, 0, 0, 81]], np.int16)
+    with ShardWriter(tmp_path / split, split, 1, classes=[f"box_{k}" for k in range(284)]) as writer:
+        for sample in samples:
+            writer.write(sample)
+    write_evaluation_index(tmp_path / split, {s["__key__"]: {"context": [0, 1], "target": [2]} for s in samples})
+    common = dict(root=str(tmp_path), batch_size=2, eval_batch_size=2, resampled=False, image_size=(8, 12))
+    loader = getattr(MultiViewDataModule(**common), f"{split}_dataloader")
+    assert {"s_0", "s_1"} <= set(_keys(loader()))  # no own occupancy list: 81 is a class of the set's classes
+    update_index(tmp_path / split, {"occupancy_classes": [f"occ_{k}" for k in range(80)]})
+    with pytest.raises(SampleError) as info:
+        _keys(getattr(MultiViewDataModule(**common), f"{split}_dataloader")())
+    assert str(info.value) == (
+        f"{tmp_path / split / (split + '-000001.tar')}: sample 's_1': field 'occ': expected voxel indices >= 0 and "
+        "labels in [0, 80] or 255 (ignored) for index.json's occupancy_classes (80), found label 81"
+    )
 
 
 def test_skipped_count_is_seen_from_worker_processes(tmp_path):

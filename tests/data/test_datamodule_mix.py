@@ -67,6 +67,24 @@ def test_train_mix_refuses_bad_weights_and_different_class_lists(two_sets, tmp_p
         dm.train_dataloader()
 
 
+def test_train_mix_refuses_sets_with_different_occupancy_class_lists(two_sets, tmp_path):
+    from unisplat.classes import CLASSES
+    from unisplat.data.shards import ShardWriter
+
+    own = tmp_path / "own" / "train"
+    with ShardWriter(own, "train", 1, meta={"occupancy_classes": ["chair", "table"]}) as w:
+        for i in range(2):
+            w.write(slim(f"own_{i}", i))
+    dm = MultiViewDataModule(train_mix={str(two_sets / "scannet"): 1.0, str(tmp_path / "own"): 1.0}, batch_size=2,
+                             batches_per_epoch=1)
+    with pytest.raises(ValueError, match="different occupancy class lists: .*'chair', 'table'"):
+        dm.train_dataloader()
+    with ShardWriter(own, "train", 1, meta={"occupancy_classes": list(CLASSES)}) as w:  # the same list, stated
+        for i in range(2):
+            w.write(slim(f"own_{i}", i))
+    assert len(keys_drawn(dm)) == 2
+
+
 def test_paper_scannet_mix_config_names_the_two_converted_sets_and_single_set_configs_are_unchanged():
     config = yaml.safe_load((REPO / "configs" / "pretrain" / "paper_scannet_mix.yaml").read_text())
     data = config["data"]["init_args"]

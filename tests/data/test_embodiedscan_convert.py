@@ -12,6 +12,7 @@ from embodiedscan_fixture import AXIS_ALIGN, CATEGORIES, cam2global, write_relea
 from unisplat.data.converters.embodiedscan import (
     OCC_IGNORE,
     class_mapping,
+    index_meta,
     clip_occupancy,
     occupancy_paths,
     parse_scan,
@@ -117,7 +118,7 @@ def test_a_pkl_carrying_anything_but_plain_data_is_refused_without_running_it(tm
 
 def test_convert_writes_clips_with_boxes_occupancy_prompts_cameras_and_depth(tmp_path):
     from unisplat.data.converters import ConvertOptions, convert
-    from unisplat.data.shards import index_urls, iter_samples, read_index
+    from unisplat.data.shards import class_counts, index_urls, iter_samples, read_index
 
     root, out = tmp_path / "release", tmp_path / "out"
     root.mkdir()
@@ -130,7 +131,8 @@ def test_convert_writes_clips_with_boxes_occupancy_prompts_cameras_and_depth(tmp
     index = read_index(out / "val")
     assert index["classes"] == list(DETECTION_CLASSES) and index["occupancy_classes"] == list(OCCUPANCY_CLASSES)
     assert index["occupancy_grid"]["origin"] == [-3.2, -3.2, -0.78]
-    samples = {s["meta"]["sample_idx"]: s for s in iter_samples(index_urls(out / "val"), num_classes=len(DETECTION_CLASSES))}
+    assert class_counts(index) == {"num_classes": len(DETECTION_CLASSES), "occupancy_classes": len(OCCUPANCY_CLASSES)}
+    samples = {s["meta"]["sample_idx"]: s for s in iter_samples(index_urls(out / "val"), **class_counts(index))}
     assert samples.keys() == {"scannet/scene0000_00", "matterport3d/bldg/region0"}
     for sample in samples.values():
         assert sample["meta"]["images"] == [0, 2, 4]  # EmbodiedScan's ordered rule: step (6 - 1) // 2
@@ -147,7 +149,7 @@ def test_convert_writes_clips_with_boxes_occupancy_prompts_cameras_and_depth(tmp
 
 def test_the_cli_converts_training_clips_as_seeded_draws(tmp_path, capsys):
     from unisplat.cli import main
-    from unisplat.data.shards import index_urls, iter_samples
+    from unisplat.data.shards import class_counts, index_urls, iter_samples, read_index
 
     root = tmp_path / "release"
     root.mkdir()
@@ -156,7 +158,8 @@ def test_the_cli_converts_training_clips_as_seeded_draws(tmp_path, capsys):
     main(["data", "convert", "embodiedscan", str(root), "--out", str(tmp_path / "out"), "--views", "3",
           "--res", "12", "16", "--no-progress"])  # fmt: skip
     assert "converted 4 clips of 3 views at 12x16" in capsys.readouterr().out  # 6 // 3 draws per scan
-    samples = list(iter_samples(index_urls(tmp_path / "out" / "train"), num_classes=len(DETECTION_CLASSES)))
+    train = tmp_path / "out" / "train"
+    samples = list(iter_samples(index_urls(train), **class_counts(read_index(train))))
     for s in samples:
         ids = s["meta"]["images"]
         assert len(set(ids)) == 3 and ids == sorted(ids) and "refer" in s
@@ -176,3 +179,21 @@ def test_schema_takes_ignored_occupancy_voxels_and_multi_target_prompts():
     sample["refer"], sample["occ"] = [], np.array([[0, 0, 0, 254]], np.int16)
     with pytest.raises(SampleError, match="or 255"):
         validate_sample(sample, "test")
+
+
+def test_occupancy_labels_above_the_80_occupancy_classes_are_refused_when_the_set_is_written(tmp_path):
+    """Labels 81..284 are box class ids, not occupancy ones: the writer (meta = index_meta()) refuses them."""
+    from unisplat.data.shards import ShardWriter
+
+    n = len(OCCUPANCY_CLASSES)
+    assert n == 80 < len(DETECTION_CLASSES)
+    ok, bad = plane_sample("ok"), plane_sample("bad")
+    ok["occ"], bad["occ"] = np.array([[1, 2, 3, n]], np.int16), np.array([[1, 2, 3, n + 1]], np.int16)
+    with pytest.raises(SampleError) as info:
+        with ShardWriter(tmp_path, "val", 4, meta=index_meta(), classes=DETECTION_CLASSES) as writer:
+            writer.write(ok)
+            writer.write(bad)
+    assert str(info.value) == (
+        f"{tmp_path / 'val-000000.tar'}: sample 'bad': field 'occ': expected voxel indices >= 0 and labels in "
+        f"[0, {n}] or 255 (ignored) for index.json's occupancy_classes ({n}), found label {n + 1}"
+    )

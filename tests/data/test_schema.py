@@ -72,6 +72,8 @@ CORRUPTIONS = [
     ("teacher sem size", "teacher.sem", lambda s: s[..., :-1], "teacher.sem", "shape [4, *, 8, 12]"),
     ("teacher dtype", "teacher.points", lambda p: p.astype(np.float32), "teacher.points", "float16"),
     ("box columns", "boxes", lambda b: b[:, :9], "boxes", "shape [*, 10]"),
+    ("occupancy label range", "occ", lambda o: o + np.array([0, 0, 0, len(CLASSES)], np.int16), "occ",
+     f"labels in [0, {len(CLASSES)}] or 255 (ignored) for index.json's classes ({len(CLASSES)}), found label 12"),
     ("refer target", "refer", [{"text": "x", "target": 5, "distractors": 0}], "refer[0]", "box index"),
     ("dotted key", "__key__", "scene.001", "__key__", "no '/', dots"),
     ("slash key", "__key__", "scenes/a", "__key__", "no '/', dots"),
@@ -94,6 +96,20 @@ def test_each_corruption_names_shard_key_and_field(sample, name, path, value, fi
     assert err.key == bad["__key__"]
     message = str(err)
     assert "train-000003.tar" in message and repr(field) in message and expect in message, message
+
+
+def test_occupancy_labels_are_checked_against_the_occupancy_class_count_when_given(sample):
+    sample["occ"] = np.array([[1, 2, 3, 80], [0, 0, 0, 255]], np.int16)
+    assert validate_sample(sample, "s.tar", num_classes=284, occupancy_classes=80) is sample
+    sample["occ"][0, 3] = 81
+    assert validate_sample(sample, "s.tar", num_classes=284) is sample  # no own occupancy list: the box classes'
+    with pytest.raises(SampleError) as info:
+        validate_sample(sample, "shards/val-000000.tar", num_classes=284, occupancy_classes=80)
+    assert (info.value.shard, info.value.key, info.value.field) == ("shards/val-000000.tar", "plane_0", "occ")
+    assert str(info.value) == (
+        "shards/val-000000.tar: sample 'plane_0': field 'occ': expected voxel indices >= 0 and labels in [0, 80] "
+        "or 255 (ignored) for index.json's occupancy_classes (80), found label 81"
+    )
 
 
 def test_decode_reports_missing_and_unreadable_files(sample):

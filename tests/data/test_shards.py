@@ -15,11 +15,17 @@ from unisplat.data.schema import SCHEMA_VERSION, SampleError, encode
 from unisplat.data.shards import (
     ShardWriter,
     SkipCounter,
+    class_counts,
+    index_urls,
     iter_samples,
     read_evaluation_index,
     read_index,
+    update_index,
     write_evaluation_index,
 )
+
+BOX_CLASSES = [f"box_{k}" for k in range(1, 285)]  # EmbodiedScan-sized: 284 box classes, 80 occupancy classes
+OCC_CLASSES = [f"occ_{k}" for k in range(1, 81)]
 
 
 @pytest.fixture
@@ -208,3 +214,56 @@ def test_evaluation_index_round_trip_and_checks(tmp_path):
     with pytest.raises(ValueError, match="entry 'c'"):
         write_evaluation_index(tmp_path, {"c": {"context": [0]}})
     assert read_evaluation_index(tmp_path) == entries  # the failed write left the file alone
+
+
+def _with_occ_label(key: str, label: int) -> dict:
+    sample = plane_sample(key)
+    sample["occ"] = np.array([[1, 2, 3, label], [0, 0, 0, 255]], np.int16)
+    return sample
+
+
+def _occ_message(url: str, key: str, label: int) -> str:
+    return (f"{url}: sample {key!r}: field 'occ': expected voxel indices >= 0 and labels in [0, 80] or 255 (ignored) "
+            f"for index.json's occupancy_classes (80), found label {label}")
+
+
+def test_the_writer_checks_occupancy_labels_against_metas_occupancy_classes(tmp_path):
+    meta = {"occupancy_classes": OCC_CLASSES}
+    with ShardWriter(tmp_path / "ok", "val", 2, meta=meta, classes=BOX_CLASSES) as writer:
+        writer.write(_with_occ_label("in_range", 80))
+    assert read_index(tmp_path / "ok")["occupancy_classes"] == OCC_CLASSES
+    with pytest.raises(SampleError) as info:
+        with ShardWriter(tmp_path / "bad", "val", 2, meta=meta, classes=BOX_CLASSES) as writer:
+            writer.write(_with_occ_label("above", 81))  # a box class id, not an occupancy class
+    assert str(info.value) == _occ_message(str(tmp_path / "bad" / "val-000000.tar"), "above", 81)
+    assert not (tmp_path / "bad" / "index.json").exists()
+    with ShardWriter(tmp_path / "same", "val", 2, classes=BOX_CLASSES) as writer:  # no own list: the box classes'
+        writer.write(_with_occ_label("box_range", 284))
+    with pytest.raises(ValueError, match=r"ShardWriter\(.*'val'\): meta: 'occupancy_classes' must be a non-empty list"):
+        ShardWriter(tmp_path / "x", "val", meta={"occupancy_classes": []})
+
+
+def test_readers_check_occupancy_labels_against_index_jsons_occupancy_classes(tmp_path):
+    with ShardWriter(tmp_path, "val", 1, classes=BOX_CLASSES) as writer:
+        writer.write(_with_occ_label("in_range", 80))
+        writer.write(_with_occ_label("above", 81))
+    assert class_counts(read_index(tmp_path)) == {"num_classes": 284, "occupancy_classes": None}
+    assert len(list(iter_samples(index_urls(tmp_path), **class_counts(read_index(tmp_path))))) == 2
+    update_index(tmp_path, {"occupancy_classes": OCC_CLASSES})
+    counts = class_counts(read_index(tmp_path))
+    assert counts == {"num_classes": 284, "occupancy_classes": 80}
+    assert [s["__key__"] for s in iter_samples(index_urls(tmp_path)[0], **counts)] == ["in_range"]
+    with pytest.raises(SampleError) as info:
+        list(iter_samples(index_urls(tmp_path), **counts))
+    assert str(info.value) == _occ_message(str(tmp_path / "val-000001.tar"), "above", 81)
+
+
+def test_read_index_refuses_occupancy_classes_that_are_not_a_list_of_names(tmp_path):
+    write_set(tmp_path, "train", [plane_sample("a")])
+    index = json.loads((tmp_path / "index.json").read_text())
+    for bad in ([], "chair", [1, 2]):
+        (tmp_path / "index.json").write_text(json.dumps({**index, "occupancy_classes": bad}))
+        with pytest.raises(ValueError) as info:
+            read_index(tmp_path)
+        assert str(info.value) == (f"{tmp_path / 'index.json'}: 'occupancy_classes' must be a non-empty list of "
+                                   f"class names, got {bad!r}")

@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 
 from unisplat.data.schema import validate_sample
-from unisplat.data.shards import iter_samples, read_evaluation_index, read_index
+from unisplat.data.shards import class_counts, iter_samples, read_evaluation_index, read_index
 from unisplat.data.synthetic import (
     CLASSES,
     context_overlap,
@@ -336,7 +336,10 @@ def test_write_split_round_trips_and_writes_the_evaluation_index(tmp_path):
     index = read_index(out)
     assert index["samples"] == 3 and index["views"] == 3 and index["height"] == 16 and index["sem_dim"] == 64
     assert index["dataset"] == "synthetic" and index["text_encoder"] == "builtin" and len(index["shards"]) == 2
-    samples = list(iter_samples([str(out / n) for n in index["shards"]]))
+    # occupancy labels are class ids of CLASSES: no own occupancy list, validated against classes as before
+    assert "occupancy_classes" not in index and index["classes"] == list(CLASSES)
+    assert class_counts(index) == {"num_classes": len(CLASSES), "occupancy_classes": None}
+    samples = list(iter_samples([str(out / n) for n in index["shards"]], **class_counts(index)))
     assert [s["__key__"] for s in samples] == [f"synth_val_{i:06d}" for i in range(3)]
     again = generate_scene((4, 1, 1), views=3, res=16, key="synth_val_000001")
     for name in ("rgb", "cams", "depth", "label", "occ"):

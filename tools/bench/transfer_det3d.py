@@ -33,7 +33,7 @@ from pathlib import Path
 
 import torch
 
-from unisplat.data.shards import index_urls, iter_shard, read_index
+from unisplat.data.shards import class_counts, index_urls, iter_shard, read_index
 from unisplat.files import write_text_atomic
 from unisplat.lifting import VoxelGrid
 from unisplat.metrics.det3d import IOU_THRESHOLDS, Detection3DMetric
@@ -87,8 +87,9 @@ def finetune(out: Path, name: str, seed: int, steps: int, root: str, pretrained:
 
 
 def _scenes(split_dir: Path):
+    class_args = class_counts(read_index(split_dir))
     for url in index_urls(split_dir):
-        yield from iter_shard(url, num_classes=len(read_index(split_dir)["classes"]))
+        yield from iter_shard(url, **class_args)
 
 
 def chance(root: str, seed: int, boxes_per_class: int) -> dict:

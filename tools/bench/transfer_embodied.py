@@ -43,7 +43,7 @@ import numpy as np
 import torch
 
 from unisplat.cli import main as cli_main
-from unisplat.data.shards import index_urls, iter_shard, read_index
+from unisplat.data.shards import class_counts, index_urls, iter_shard, read_index
 from unisplat.files import write_text_atomic
 from unisplat.lifting import VoxelGrid
 from unisplat.metrics.occupancy import OccupancyMetric, occupancy_grid
@@ -114,9 +114,9 @@ def run_cell(task: str, init: str, seed: int, args: argparse.Namespace, pretrain
 
 
 def _scenes(root: Path, split: str):
-    classes = read_index(root / split)["classes"]
+    class_args = class_counts(read_index(root / split))
     for url in index_urls(root / split):
-        yield from iter_shard(url, num_classes=len(classes))
+        yield from iter_shard(url, **class_args)
 
 
 def occupancy_baselines(root: Path) -> dict[str, dict[str, float]]:

@@ -48,6 +48,7 @@ from .schema import CLASSES, SampleError
 from .shards import (
     BadSamples,
     SkipCounter,
+    class_counts,
     decode_samples,
     expand_urls,
     index_urls,
@@ -162,6 +163,7 @@ class ClipStream(IterableDataset):
         expected: dict[str, int] | None = None,
         sources: list[list[str]] | None = None,
         weights: list[float] | None = None,
+        occupancy_classes: int | None = None,
     ) -> None:
         super().__init__()
         self.context_range = context_range
@@ -174,6 +176,7 @@ class ClipStream(IterableDataset):
         self.rank, self.world_size = rank, world_size
         self.resampled, self.shardshuffle, self.shuffle_buffer, self.seed = resampled, shardshuffle, shuffle_buffer, seed
         self.skip_bad, self.counter, self.num_classes = skip_bad, counter, num_classes
+        self.occupancy_classes = occupancy_classes
         self.expected = shard_counts(urls) if expected is None else expected
         self.epoch = 0
         self.index_mode = isinstance(sampler, IndexViewSampler)
@@ -219,7 +222,8 @@ class ClipStream(IterableDataset):
         else:
             pipelines = [self._read(worker, bad, urls, "source", i) for i, urls in enumerate(self.sources)]
             raw = wds.DataPipeline(lambda: seeded_mix(pipelines, self.weights, self._rng(worker, "mix")))
-        pipeline = wds.DataPipeline(raw, *decode_samples(bad, self.num_classes), self._select_views(worker, bad))
+        decode = decode_samples(bad, self.num_classes, self.occupancy_classes)
+        pipeline = wds.DataPipeline(raw, *decode, self._select_views(worker, bad))
         return iter(pipeline)
 
     def _select_views(self, worker: int, bad: BadSamples) -> Callable[[Iterable[dict]], Iterator[dict]]:
@@ -270,7 +274,7 @@ class ClipStream(IterableDataset):
             wds.SimpleShardList(self.urls),
             read_shards(self.expected, bad, on_shard=self._on_shard(worker)),
             wds.select(lambda s: s["__key__"] in wanted and s["__key__"] not in seen),
-            *decode_samples(bad, self.num_classes),
+            *decode_samples(bad, self.num_classes, self.occupancy_classes),
         )
         last = None
         for sample in pipeline:
@@ -400,7 +404,8 @@ class MultiViewDataModule(L.LightningDataModule):
             from set s with probability w_s / Σ w (``wds.RandomMix``; the paper pretrains on ScanNet + ScanNet++).
             A set is a converted data root (its ``train/index.json``), a shard-set folder (its ``index.json``)
             or a webdataset URL spec. It replaces ``train_urls`` / ``<root>/train``; val and test still come from
-            ``root`` (or ``val_urls`` / ``test_urls``). The sets must share one class list. None: one set.
+            ``root`` (or ``val_urls`` / ``test_urls``). The sets must share one class list and one occupancy
+            class list (``occupancy_classes``, else ``classes``). None: one set.
         synthetic: keyword arguments of ``unisplat.data.synthetic.ensure_synthetic(root, ...)`` (e.g.
             ``{scenes_per_split: {train: 256, val: 32, test: 32}, views: 4, res: 64}``), called in
             ``prepare_data``: it generates the splits whose ``index.json`` is missing under ``root`` and checks
@@ -488,8 +493,8 @@ class MultiViewDataModule(L.LightningDataModule):
 
         ensure_synthetic(str(self.root), **self.synthetic)
 
-    def _source(self, split: str) -> tuple[list[str], int | None, int]:
-        """(shard urls, sample count if known, number of classes) of ``split``."""
+    def _source(self, split: str) -> tuple[list[str], int | None, dict[str, int | None]]:
+        """(shard urls, sample count if known, class counts (:func:`class_counts`)) of ``split``."""
         folder = self._split_dir(split)
         index = read_index(folder) if folder is not None and (folder / "index.json").is_file() else None
         if self.urls[split] is not None:
@@ -499,12 +504,11 @@ class MultiViewDataModule(L.LightningDataModule):
         else:
             where = f"{folder}/index.json" if folder is not None else "no root"
             raise FileNotFoundError(f"MultiViewDataModule: no shards for split {split!r} ({where}; set {split}_urls)")
-        classes = index["classes"] if index is not None else CLASSES
-        return urls, (index["samples"] if index is not None else None), len(classes)
+        return urls, (index["samples"] if index is not None else None), class_counts(index)
 
-    def _mix_sources(self) -> tuple[list[list[str]], list[float], int | None, int]:
-        """(urls per set, weights, total sample count if every set's is known, number of classes) of train_mix."""
-        sources, samples, classes, layouts = [], 0, {}, {}
+    def _mix_sources(self) -> tuple[list[list[str]], list[float], int | None, dict[str, int | None]]:
+        """(urls per set, weights, total sample count if every set's is known, class counts) of train_mix."""
+        sources, samples, classes, occupancy, layouts, first = [], 0, {}, {}, {}, None
         for spec in self.train_mix:
             folder = next((f for f in (Path(spec) / "train", Path(spec)) if (f / "index.json").is_file()), None)
             if folder is None:
@@ -515,13 +519,16 @@ class MultiViewDataModule(L.LightningDataModule):
             sources.append(index_urls(folder))
             samples = None if samples is None else samples + int(index["samples"])
             classes[spec] = list(index["classes"])
+            occupancy[spec] = list(index.get("occupancy_classes", index["classes"]))  # own list, else classes'
             layouts[spec] = (index.get("height"), index.get("width"))
+            first = index if first is None else first
         if len({tuple(c) for c in classes.values()}) > 1:
             raise ValueError(f"MultiViewDataModule: train_mix sets have different class lists: {classes}")
+        if len({tuple(c) for c in occupancy.values()}) > 1:
+            raise ValueError(f"MultiViewDataModule: train_mix sets have different occupancy class lists: {occupancy}")
         if self.image_size is None and len(set(layouts.values())) > 1:
             raise ValueError(f"MultiViewDataModule: train_mix sets are stored at different sizes {layouts}; set image_size")
-        num_classes = len(next(iter(classes.values()))) if classes else len(CLASSES)
-        return sources, list(self.train_mix.values()), samples, num_classes
+        return sources, list(self.train_mix.values()), samples, class_counts(first)
 
     def _sampler(self, split: str) -> RandomViewSampler | IndexViewSampler:
         if self.samplers_kind[split] == "random":
@@ -546,10 +553,10 @@ class MultiViewDataModule(L.LightningDataModule):
         train = split == "train"
         sources = weights = None
         if train and self.train_mix is not None:
-            sources, weights, samples, num_classes = self._mix_sources()
+            sources, weights, samples, class_args = self._mix_sources()
             urls = [url for source in sources for url in source]
         else:
-            urls, samples, num_classes = self._source(split)
+            urls, samples, class_args = self._source(split)
         sampler = self._sampler(split)
         rank, world = _rank_and_world(self.trainer)
         resampled = train and self.resampled
@@ -569,7 +576,7 @@ class MultiViewDataModule(L.LightningDataModule):
         stream = ClipStream(
             urls, sampler, batch_size, self.image_size, rank, world, resampled=resampled,
             shardshuffle=train and self.shardshuffle, shuffle_buffer=self.shuffle_buffer if train else 0,
-            seed=self.seed, skip_bad=self.skip_bad, counter=counter, num_classes=num_classes,
+            seed=self.seed, skip_bad=self.skip_bad, counter=counter, **class_args,
             context_range=(self.n_context, self.n_context_max) if train and self.n_context_max else None,
             expected=shard_counts(urls), sources=sources, weights=weights,
         )  # fmt: skip

@@ -21,7 +21,15 @@ from typing import Any, Sequence
 import numpy as np
 
 from unisplat.data.schema import CLASSES, SampleError
-from unisplat.data.shards import INDEX_FILE, SkipCounter, expand_urls, index_urls, iter_samples, read_index
+from unisplat.data.shards import (
+    INDEX_FILE,
+    SkipCounter,
+    class_counts,
+    expand_urls,
+    index_urls,
+    iter_samples,
+    read_index,
+)
 from unisplat.files import write_text_atomic
 
 
@@ -72,13 +80,14 @@ def inspect_shards(
     """
     shard_urls, index = resolve_shards(urls)
     classes = list(index["classes"]) if index else list(CLASSES)
+    class_args = class_counts(index)
     stats = _Stats(classes)
     errors = _ErrorLog()
     recording = _SceneRecording(rerun_path, classes, max_scenes) if rerun_path else None
     try:
         for url in shard_urls:
             before_ok, before_bad = stats.samples, errors.count
-            for sample in iter_samples(url, skip_bad=skip_bad, counter=errors, num_classes=len(classes)):
+            for sample in iter_samples(url, skip_bad=skip_bad, counter=errors, **class_args):
                 stats.add(sample)
                 if recording is not None:
                     recording.add(sample)

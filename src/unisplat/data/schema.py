@@ -199,7 +199,7 @@ def _check_teacher(sample: dict, V: int, H: int, W: int, fail) -> None:
         fail("teacher.conf", "expected confidence >= 0")
 
 
-def _check_annotations(sample: dict, num_classes: int, fail) -> None:
+def _check_annotations(sample: dict, num_classes: int, occupancy_classes: int | None, fail) -> None:
     if "boxes" in sample:
         boxes = _check_array(sample["boxes"], "boxes", np.float32, (None, 10), fail)
         _check_finite(boxes, "boxes", fail)
@@ -209,8 +209,12 @@ def _check_annotations(sample: dict, num_classes: int, fail) -> None:
     if "occ" in sample:
         occ = _check_array(sample["occ"], "occ", np.int16, (None, 4), fail)
         labels = occ[:, 3]
-        if (occ[:, :3] < 0).any() or (labels < 0).any() or ((labels > num_classes) & (labels != OCC_IGNORE)).any():
-            fail("occ", f"expected voxel indices >= 0 and labels in [0, {num_classes}] or {OCC_IGNORE} (ignored)")
+        k, source = (num_classes, "classes") if occupancy_classes is None else (occupancy_classes, "occupancy_classes")
+        bad = labels[(labels < 0) | ((labels > k) & (labels != OCC_IGNORE))]
+        if (occ[:, :3] < 0).any() or bad.size:
+            found = f"label {int(bad[0])}" if bad.size else "a negative voxel index"
+            fail("occ", f"expected voxel indices >= 0 and labels in [0, {k}] or {OCC_IGNORE} (ignored) "
+                        f"for index.json's {source} ({k}), found {found}")
     if "refer" in sample:
         refer = sample["refer"]
         n_boxes = len(sample["boxes"]) if "boxes" in sample else 0
@@ -234,10 +238,14 @@ def _check_annotations(sample: dict, num_classes: int, fail) -> None:
                 )
 
 
-def validate_sample(sample: dict, where: str, num_classes: int = len(CLASSES)) -> dict:
+def validate_sample(
+    sample: dict, where: str, num_classes: int = len(CLASSES), occupancy_classes: int | None = None
+) -> dict:
     """Check ``sample`` against the schema; raise :class:`SampleError` naming ``where`` (the shard), key, field.
 
-    Returns the sample unchanged. ``num_classes`` is the length of the shard set's class list.
+    Returns the sample unchanged. ``num_classes`` is the length of the shard set's class list (box and
+    pixel labels); ``occupancy_classes`` that of its ``occupancy_classes`` list where it has its own
+    (EmbodiedScan), else occupancy labels are checked against ``num_classes`` too.
     """
     key = sample.get("__key__") if isinstance(sample, dict) else None
     key_str = str(key) if key is not None else "?"
@@ -260,7 +268,7 @@ def validate_sample(sample: dict, where: str, num_classes: int = len(CLASSES)) -
     _check_dense(sample, V, H, W, num_classes, fail)
     if "teacher" in sample:
         _check_teacher(sample, V, H, W, fail)
-    _check_annotations(sample, num_classes, fail)
+    _check_annotations(sample, num_classes, occupancy_classes, fail)
     return sample
 
 

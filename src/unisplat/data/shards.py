@@ -21,7 +21,8 @@ Writer API (what converters and teachers use; small and stable):
 - ``rewrite_shard(src, transform, dst=None)`` — one shard rewritten atomically in schema v2, each sample
   through ``transform(sample) -> sample`` (same key, same order; e.g. teacher fields added); then
   ``update_index(shard_dir, {...})`` records what changed (``sem_dim``, teachers, ``schema_version``).
-- ``read_index``, ``write_index``, ``read_evaluation_index``, ``index_urls``, ``shard_name``.
+- ``read_index``, ``write_index``, ``read_evaluation_index``, ``index_urls``, ``shard_name``; ``class_counts(index)``
+  gives the class counts samples are validated against (``iter_shard(url, **class_counts(index))``).
 
 Reading (:func:`iter_samples`, and the DataModule) is a ``webdataset.DataPipeline`` of webdataset's
 stages: a shard list, :func:`read_shards` (``webdataset.tarfile_to_samples`` with a handler, one shard
@@ -135,7 +136,8 @@ class ShardWriter:
         out_dir: folder of the shard set (created if missing).
         split: split name, the shard file prefix (``train``, ``val``, ``test``).
         samples_per_shard: samples per tar.
-        meta: extra entries for ``index.json`` (e.g. ``{"dataset": "synthetic", "seed": 0}``).
+        meta: extra entries for ``index.json`` (e.g. ``{"dataset": "synthetic", "seed": 0}``); an
+            ``occupancy_classes`` list there is the one occupancy labels are checked against.
         classes: the class list label ids refer to (label k >= 1 is ``classes[k - 1]``).
     """
 
@@ -153,6 +155,9 @@ class ShardWriter:
             raise ValueError(f"ShardWriter: split must be a plain name (letters, digits, _ -), got {split!r}")
         self.out_dir, self.split, self.samples_per_shard = Path(out_dir), split, samples_per_shard
         self.meta, self.classes = dict(meta or {}), list(classes)
+        if "occupancy_classes" in self.meta:
+            _check_occupancy_classes(self.meta["occupancy_classes"], f"ShardWriter({self.out_dir}, {split!r}): meta")
+        self._counts = class_counts({**self.meta, "classes": self.classes})
         self.shards: list[str] = []
         self.shard_samples: list[int] = []
         self._tar: _AtomicTar | None = None
@@ -168,7 +173,7 @@ class ShardWriter:
     def write(self, sample: dict) -> None:
         """Validate ``sample`` (raises :class:`SampleError`) and append it to the current shard."""
         where = str(self.out_dir / shard_name(self.split, len(self.shards)))
-        validate_sample(sample, where, num_classes=len(self.classes))
+        validate_sample(sample, where, **self._counts)
         self._layout = _check_layout(self._layout, sample, where)
         if sample["__key__"] in self._keys:
             raise SampleError(where, sample["__key__"], "__key__", "duplicate key in this shard set")
@@ -242,7 +247,25 @@ def read_index(shard_dir: str | os.PathLike) -> dict[str, Any]:
         or not all(isinstance(n, int) and n >= 0 for n in counts)
     ):
         raise ValueError(f"{path}: 'shard_samples' must list one sample count per shard, got {counts!r}")
+    if "occupancy_classes" in index:
+        _check_occupancy_classes(index["occupancy_classes"], str(path))
     return index
+
+
+def _check_occupancy_classes(names: Any, where: str) -> None:
+    if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
+        raise ValueError(f"{where}: 'occupancy_classes' must be a non-empty list of class names, got {names!r}")
+
+
+def class_counts(index: dict[str, Any] | None) -> dict[str, int | None]:
+    """The class counts a set's samples are validated against, as keyword arguments of :func:`validate_sample`
+    and the readers: ``num_classes`` = len(``classes``), ``occupancy_classes`` = len(``occupancy_classes``)
+    where the set has its own occupancy list, else None (occupancy labels use ``classes``, as in the synthetic
+    sets). Without an index: :data:`CLASSES`."""
+    if index is None:
+        return {"num_classes": len(CLASSES), "occupancy_classes": None}
+    occupancy = index.get("occupancy_classes")
+    return {"num_classes": len(index["classes"]), "occupancy_classes": None if occupancy is None else len(occupancy)}
 
 
 def update_index(shard_dir: str | os.PathLike, entries: dict[str, Any]) -> dict[str, Any]:
@@ -513,24 +536,27 @@ def read_shards(
     return stage
 
 
-def _assemble_and_validate(num_classes: int) -> Callable[[dict], dict]:
+def _assemble_and_validate(num_classes: int, occupancy_classes: int | None = None) -> Callable[[dict], dict]:
     def fn(files: dict) -> dict:
         where = str(files.get("__url__", "?"))
         problem = check_key(files.get("__key__"))
         if problem:
             raise SampleError(where, str(files.get("__key__")), "__key__", problem)
-        return validate_sample(assemble(files, where), where, num_classes)
+        return validate_sample(assemble(files, where), where, num_classes, occupancy_classes)
 
     return fn
 
 
-def decode_samples(bad: BadSamples | None = None, num_classes: int = len(CLASSES)) -> list:
+def decode_samples(
+    bad: BadSamples | None = None, num_classes: int = len(CLASSES), occupancy_classes: int | None = None
+) -> list:
     """Pipeline stages: ``wds.decode`` with this schema's file decoder only (no pickle / torch.load
-    handlers), then a ``wds.map`` assembling and validating each sample dict; errors go to ``bad``."""
+    handlers), then a ``wds.map`` assembling and validating each sample dict (class counts: see
+    :func:`class_counts`); errors go to ``bad``."""
     bad = bad or BadSamples()
     return [
         wds.decode(webdataset_decoder, pre=[], post=[], handler=bad),
-        wds.map(_assemble_and_validate(num_classes), handler=bad),
+        wds.map(_assemble_and_validate(num_classes, occupancy_classes), handler=bad),
     ]
 
 
@@ -541,6 +567,7 @@ def sample_pipeline(
     num_classes: int = len(CLASSES),
     keys: set[str] | None = None,
     expected: dict[str, int] | None = None,
+    occupancy_classes: int | None = None,
 ) -> wds.DataPipeline:
     """A ``wds.DataPipeline`` of the decoded, validated samples of ``urls`` in order (see :func:`iter_samples`)."""
     bad = BadSamples(skip_bad, counter)
@@ -548,7 +575,7 @@ def sample_pipeline(
         wds.SimpleShardList(urls),
         read_shards(shard_counts(urls) if expected is None else expected, bad),
         wds.select(lambda s: s["__key__"] in keys) if keys is not None else None,
-        *decode_samples(bad, num_classes),
+        *decode_samples(bad, num_classes, occupancy_classes),
     )
 
 
@@ -559,6 +586,7 @@ def iter_shard(
     num_classes: int = len(CLASSES),
     keys: set[str] | None = None,
     expected: int | None = None,
+    occupancy_classes: int | None = None,
 ) -> Iterator[dict]:
     """The decoded, validated sample dicts of one shard (the form ``ShardWriter.write`` takes).
 
@@ -566,7 +594,7 @@ def iter_shard(
     :func:`iter_samples` for the other arguments.
     """
     counts = shard_counts([url]) if expected is None else {url: expected}
-    return iter(sample_pipeline([url], skip_bad, counter, num_classes, keys, counts))
+    return iter(sample_pipeline([url], skip_bad, counter, num_classes, keys, counts, occupancy_classes))
 
 
 def iter_samples(
@@ -575,27 +603,32 @@ def iter_samples(
     counter: SkipCounter | None = None,
     num_classes: int = len(CLASSES),
     keys: set[str] | None = None,
+    occupancy_classes: int | None = None,
 ) -> Iterator[dict]:
     """Decoded, validated samples of every shard in ``urls``, in order.
 
     Bad samples raise :class:`SampleError` (naming shard, key and field), or with ``skip_bad`` are
     skipped, counted in ``counter`` and logged (a truncated or unreadable shard counts once and its
     remaining samples are lost). ``keys`` limits decoding to those sample keys. Shard counts come from
-    the ``index.json`` beside the shards (see :func:`shard_counts`).
+    the ``index.json`` beside the shards (see :func:`shard_counts`); the class counts are the set's
+    (pass ``**class_counts(read_index(folder))``, see :func:`class_counts`).
     """
-    return iter(sample_pipeline(expand_urls(urls), skip_bad, counter, num_classes, keys))
+    return iter(sample_pipeline(expand_urls(urls), skip_bad, counter, num_classes, keys, None, occupancy_classes))
 
 
 def write_shard(
-    path: str | os.PathLike, samples: Iterable[dict], num_classes: int = len(CLASSES)
+    path: str | os.PathLike,
+    samples: Iterable[dict],
+    num_classes: int = len(CLASSES),
+    occupancy_classes: int | None = None,
 ) -> dict[str, Any]:
     """Write ``samples`` as one schema-v2 shard at ``path``, atomically (``webdataset.TarWriter`` into
     ``<path>.tmp``, fsync, rename once every sample is written; a failure leaves ``path`` as it was).
 
-    Each sample is validated; keys must be unique and views, resolution and ``sem_dim`` equal across the
-    shard. The shard's ``index.json`` is not touched (see :func:`update_index`, or use
-    :class:`ShardWriter` for a whole set). Returns ``{"shard": name, "samples": n, "views", "height",
-    "width", "sem_dim"}``.
+    Each sample is validated (class counts: see :func:`class_counts`); keys must be unique and views,
+    resolution and ``sem_dim`` equal across the shard. The shard's ``index.json`` is not touched (see
+    :func:`update_index`, or use :class:`ShardWriter` for a whole set). Returns ``{"shard": name,
+    "samples": n, "views", "height", "width", "sem_dim"}``.
     """
     path = Path(path)
     tar = _AtomicTar(path)
@@ -603,7 +636,7 @@ def write_shard(
     try:
         for sample in samples:
             where = str(path)
-            validate_sample(sample, where, num_classes)
+            validate_sample(sample, where, num_classes, occupancy_classes)
             layout = _check_layout(layout, sample, where)
             if sample["__key__"] in keys:
                 raise SampleError(where, sample["__key__"], "__key__", "duplicate key in this shard")
@@ -624,6 +657,7 @@ def rewrite_shard(
     transform: Callable[[dict], dict],
     dst: str | os.PathLike | None = None,
     num_classes: int = len(CLASSES),
+    occupancy_classes: int | None = None,
 ) -> dict[str, Any]:
     """Rewrite one shard atomically in schema v2, every sample through ``transform``.
 
@@ -637,20 +671,21 @@ def rewrite_shard(
     src = Path(src)
 
     def transformed() -> Iterator[dict]:
-        for sample in iter_shard(str(src), num_classes=num_classes):
+        for sample in iter_shard(str(src), num_classes=num_classes, occupancy_classes=occupancy_classes):
             out = transform(sample)
             if not isinstance(out, dict) or out.get("__key__") != sample["__key__"]:
                 got = out.get("__key__") if isinstance(out, dict) else type(out).__name__
                 raise SampleError(str(src), sample["__key__"], "__key__", f"transform must keep the key, got {got!r}")
             yield out
 
-    return write_shard(dst if dst is not None else src, transformed(), num_classes)
+    return write_shard(dst if dst is not None else src, transformed(), num_classes, occupancy_classes)
 
 
 __all__ = [
     "BadSamples",
     "ShardWriter",
     "SkipCounter",
+    "class_counts",
     "decode_samples",
     "expand_urls",
     "index_urls",

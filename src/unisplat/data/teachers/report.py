@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from unisplat.data.schema import SampleError
-from unisplat.data.shards import iter_shard, read_index
+from unisplat.data.shards import class_counts, iter_shard, read_index
 from unisplat.data.teachers.base import Teacher, index_record
 from unisplat.data.teachers.teach import clip_images, iter_batches
 from unisplat.files import write_text_atomic
@@ -100,14 +100,14 @@ def agreement_report(
     from tqdm.auto import tqdm
 
     index = read_index(in_dir)
-    num_classes = len(index["classes"])
+    class_args = class_counts(index)
     report = AgreementReport()
     if teacher is not None:
         teacher.bind(index)
     bar = tqdm(total=index["samples"], unit="clip", desc="agreement", disable=not progress)
     for name in index["shards"]:
         url = str(Path(in_dir) / name)
-        for chunk in iter_batches(iter_shard(url, num_classes=num_classes), batch):
+        for chunk in iter_batches(iter_shard(url, **class_args), batch):
             if teacher is None:
                 fields = [s.get("teacher", {}) for s in chunk]
             else:

@@ -23,7 +23,15 @@ from typing import Any
 import torch
 
 from unisplat.data.schema import CLASSES, SCHEMA_VERSION, SampleError, validate_sample
-from unisplat.data.shards import EVALUATION_INDEX_FILE, INDEX_FILE, iter_shard, read_index, write_index, write_shard
+from unisplat.data.shards import (
+    EVALUATION_INDEX_FILE,
+    INDEX_FILE,
+    class_counts,
+    iter_shard,
+    read_index,
+    write_index,
+    write_shard,
+)
 from unisplat.data.teachers.base import Provenance, Teacher, index_record, merge_teacher_fields, parse_provenance
 from unisplat.files import write_text_atomic
 from unisplat.text.record import index_fields
@@ -40,10 +48,12 @@ def clip_images(sample: dict) -> torch.Tensor:
     return torch.from_numpy(sample["rgb"]).permute(0, 3, 1, 2).float() / 255.0
 
 
-def write_shard_atomic(path: Path, samples: Sequence[dict], num_classes: int = len(CLASSES)) -> None:
+def write_shard_atomic(
+    path: Path, samples: Sequence[dict], num_classes: int = len(CLASSES), occupancy_classes: int | None = None
+) -> None:
     """Write validated ``samples`` as one shard tar at ``path`` (``unisplat.data.shards.write_shard``:
     webdataset's TarWriter, temp file, fsync, rename; deterministic bytes)."""
-    write_shard(path, samples, num_classes)
+    write_shard(path, samples, num_classes, occupancy_classes)
 
 
 def iter_batches(samples: Iterator[dict], size: int) -> Iterator[list[dict]]:
@@ -73,8 +83,9 @@ def _read_state(out_dir: Path, record: dict) -> dict[str, Any]:
 
 
 def teach_sample(teacher: Teacher, batch: list[dict], where: str, num_classes: int,
-                 sem_storage: str = "fp16") -> list[dict]:
-    """The samples of ``batch`` with the teacher's fields merged in (``sem`` in ``sem_storage``), validated."""
+                 sem_storage: str = "fp16", occupancy_classes: int | None = None) -> list[dict]:
+    """The samples of ``batch`` with the teacher's fields merged in (``sem`` in ``sem_storage``), validated
+    (class counts: ``unisplat.data.shards.class_counts``)."""
     from unisplat.data.teachers.sem_convert import store_sem
 
     for sample in batch:
@@ -88,7 +99,7 @@ def teach_sample(teacher: Teacher, batch: list[dict], where: str, num_classes: i
         key = sample["__key__"]
         new = {k: v for k, v in sample.items() if k != "__url__"}
         new["teacher"] = merge_teacher_fields(sample.get("teacher"), fields, provenance, where, key)
-        out.append(validate_sample(new, where, num_classes))
+        out.append(validate_sample(new, where, num_classes, occupancy_classes))
     return out
 
 
@@ -151,7 +162,7 @@ def teach_set(
     record = index_record(teacher.provenance())
     out_dir.mkdir(parents=True, exist_ok=True)
     state = _read_state(out_dir, record)
-    num_classes = len(index["classes"])
+    class_args = class_counts(index)
     counts = dict(zip(index["shards"], index.get("shard_samples", [None] * len(index["shards"]))))
     bar = tqdm(total=index["samples"], unit="clip", desc=f"teach {teacher.name}", disable=not progress)
     for name in index["shards"]:
@@ -160,13 +171,13 @@ def teach_set(
             bar.update(counts.get(name) or 0)
             continue
         samples: list[dict] = []
-        for chunk in iter_batches(iter_shard(str(src), num_classes=num_classes), batch):
-            samples += teach_sample(teacher, chunk, str(src), num_classes, sem_storage)
+        for chunk in iter_batches(iter_shard(str(src), **class_args), batch):
+            samples += teach_sample(teacher, chunk, str(src), sem_storage=sem_storage, **class_args)
             bar.update(len(chunk))
         if counts.get(name) is not None and len(samples) != counts[name]:
             raise SampleError(str(src), "?", "tar", f"index.json lists {counts[name]} samples, the shard holds "
                                                     f"{len(samples)}")
-        write_shard_atomic(dst, samples, num_classes)
+        write_shard_atomic(dst, samples, **class_args)
         _note_kept(state, samples, teacher.groups, str(dst))
         state["done"].append(name)
         write_text_atomic(out_dir / STATE_FILE, json.dumps(state, indent=1))
