@@ -36,6 +36,13 @@
 # Also rejected (issue 23, `unisplat verdict` on all 29 val scenes, 200 steps with total_steps 200, 1 thread,
 # load ~14): lr 2e-3 vs 1e-3 — context PSNR 13.9 vs 14.2 dB, target 12.3 vs 12.6 dB, C_final rotation median
 # 17.7° vs 16.7° (mean 26.6° vs 26.7°); worse at every logged val step (13.59 vs 13.89 dB at step 127), so lr stays 1e-3.
+# Also rejected (issue 23, session 6; 420 steps, seed 0, `unisplat verdict` on the 29 val scenes; this config: 14.9 /
+# 14.1 dB, C_final rotation 23.4° / 11.7° mean / median; seed 1: 15.1 / 14.3 dB, 24.8° / 13.5°): child heads'
+# max_scale_ratio 1.0 15.1 / 14.2 dB, 24.2° / 11.3°; batch 2 for 660 steps 15.1 / 14.1, 24.7° / 13.8°; rgb_shortcut
+# 15.0 / 14.2, 24.0° / 13.3°; 1,024 training scenes instead of 256 (same val/test) 15.0 / 14.2, 24.7° / 14.0° —
+# all within the seed spread. tools/bench/render_ceiling.py on this config's checkpoint (29 val scenes, 100 fit
+# steps): the model renders 14.9 dB; free Gaussians from its G_app refitted at its own C_final reach 18.4 dB, true
+# geometry at the true cameras 27.8 dB, at one shared camera 15.9 dB.
 seed_everything: 0
 trainer:
   accelerator: cpu
