@@ -2,7 +2,8 @@
 # 64² images, 2 context views, patch 8, width 96, 2 + 2 alternating encoder blocks, 2 decoder blocks,
 # N_g = 64 (8×8), K_s = K_a = 4, batch 4, λ_LPIPS = 0. 420 steps, capped at 5.5 minutes: on 2 idle cores a step
 # takes 0.55 s (tools/bench/bench_train_step.py), 0.79 s in the run with data loading, validation, logging and
-# checkpoints, so `make demo` ends after ~6 minutes. The synthetic set is generated under data/synth on first use.
+# checkpoints, so `make demo` ends after 5–6 minutes (quiet machine: 6 min 04 s in session 5, 4 min 45 s in
+# session 6). The synthetic set is generated under data/synth on first use.
 #   unisplat fit --config configs/pretrain/tiny.yaml
 # Settings that make this budget learn (the paper config keeps the DESIGN defaults). "val" below = 8 validation
 # scenes after 300 steps, each setting added in turn; 10-minute numbers: tools/bench/learning_report.py (29 scenes):
