@@ -200,15 +200,34 @@ def mean_std(values: Sequence[float]) -> str:
     values = [v for v in values if isinstance(v, (int, float)) and v == v]
     if not values:
         return "–"
-    mean = sum(values) / len(values)
+    mean, var = _mean_var(values)
     if len(values) == 1:
         return f"{mean:.4g}"
-    std = math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1))
-    return f"{mean:.4g} ± {std:.2g}"
+    return f"{mean:.4g} ± {math.sqrt(var):.2g}"
+
+
+def _mean_var(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and sample variance (n - 1; 0 for one value)."""
+    mean = sum(values) / len(values)
+    return mean, sum((v - mean) ** 2 for v in values) / max(len(values) - 1, 1)
 
 
 def _ok(r: dict) -> bool:
     return r.get("error") is None and r["returncode"] == 0
+
+
+def _by_cell(records: list[dict]) -> dict[str, list[dict]]:
+    """The records grouped by cell name, in grid order (a cell's seeds together)."""
+    cells: dict[str, list[dict]] = {}
+    for r in records:
+        cells.setdefault(r["name"], []).append(r)
+    return cells
+
+
+def _column(runs: list[dict], key: str, logged: bool) -> list[float]:
+    """The finite values of one column (a logged metric, else a results.json key) over the successful runs."""
+    values = [r["metrics"].get(key) if logged else result_value(r.get("results"), key) for r in runs if _ok(r)]
+    return [float(v) for v in values if isinstance(v, (int, float)) and v == v]
 
 
 def summary_table(records: list[dict], keys: Sequence[str], eval_keys: Sequence[str] = ()) -> str:
@@ -217,10 +236,7 @@ def summary_table(records: list[dict], keys: Sequence[str], eval_keys: Sequence[
     run (``time-capped`` when a seed stopped before ``max_steps``)."""
     head = "| run | status | seeds | steps | " + " | ".join([*keys, *eval_keys]) + " |"
     lines = [head, "|" + "---|" * (len(keys) + len(eval_keys) + 4)]
-    cells: dict[str, list[dict]] = {}
-    for r in records:
-        cells.setdefault(r["name"], []).append(r)
-    for name, runs in cells.items():
+    for name, runs in _by_cell(records).items():
         ok = [r for r in runs if _ok(r)]
         failed = [r for r in runs if not _ok(r)]
         status = "ok" if not failed else "; ".join(
@@ -234,15 +250,10 @@ def summary_table(records: list[dict], keys: Sequence[str], eval_keys: Sequence[
         if capped:
             seeds = ", ".join(str(r.get("seed")) for r in capped if r.get("seed") is not None)
             step_text += f" time-capped{f' (seed {seeds})' if seeds else ''}"
-        values = [mean_std([r["metrics"].get(k) for r in ok]) for k in keys]
-        values += [mean_std([result_value(r.get("results"), k) for r in ok]) for k in eval_keys]
+        values = [mean_std(_column(runs, k, True)) for k in keys]
+        values += [mean_std(_column(runs, k, False)) for k in eval_keys]
         lines.append(f"| {name} | {status} | {len(ok)}/{len(runs)} | {step_text} | " + " | ".join(values) + " |")
     return "\n".join(lines)
-
-
-def _column(runs: list[dict], key: str, logged: bool) -> list[float]:
-    values = [r["metrics"].get(key) if logged else result_value(r.get("results"), key) for r in runs if _ok(r)]
-    return [float(v) for v in values if isinstance(v, (int, float)) and v == v]
 
 
 def difference(reference: Sequence[float], values: Sequence[float], lower_is_better: bool = False) -> str:
@@ -252,15 +263,11 @@ def difference(reference: Sequence[float], values: Sequence[float], lower_is_bet
     has fewer than two runs (no spread to judge against). ``–`` when either side has no value."""
     if not reference or not values:
         return "–"
-    delta = sum(values) / len(values) - sum(reference) / len(reference)
+    (mean_ref, var_ref), (mean, var) = _mean_var(reference), _mean_var(values)
+    delta = mean - mean_ref
     if len(reference) < 2 or len(values) < 2:
         return f"{delta:+.3g} (one seed)"
-
-    def var(v: Sequence[float]) -> float:
-        m = sum(v) / len(v)
-        return sum((x - m) ** 2 for x in v) / (len(v) - 1)
-
-    se = math.sqrt(var(reference) / len(reference) + var(values) / len(values))
+    se = math.sqrt(var_ref / len(reference) + var / len(values))
     if abs(delta) <= 2 * se:
         verdict = "≈"
     else:
@@ -275,9 +282,7 @@ def reference_table(records: list[dict], keys: Sequence[str], eval_keys: Sequenc
                     lower_is_better: Sequence[str] = LOWER_IS_BETTER) -> str:
     """Markdown table: every other cell against ``reference`` (e.g. the full model of an ablation grid), one
     column per metric, each entry :func:`difference` of the two cells' seeds."""
-    cells: dict[str, list[dict]] = {}
-    for r in records:
-        cells.setdefault(r["name"], []).append(r)
+    cells = _by_cell(records)
     if reference not in cells:
         raise SystemExit(f"unisplat grid: --reference {reference!r} is not a cell of this grid ({sorted(cells)})")
     columns = [(k, True) for k in keys] + [(k, False) for k in eval_keys]
