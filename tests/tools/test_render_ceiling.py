@@ -2,6 +2,7 @@
 context views at the true cameras but not at one camera, and its model rows reproduce the model's own render."""
 
 import json
+import math
 from pathlib import Path
 
 import lightning as L
@@ -69,6 +70,28 @@ def test_fit_recovers_the_views_at_true_cameras_but_not_at_one(tool, context):
     assert torch.equal(start.means, again.means) and torch.equal(start.features["rgb"], again.features["rgb"])
 
 
+def test_own_view_renders_match_rendering_each_views_gaussians_alone(tool, context):
+    g = tool.true_geometry(context.images, context.depth, context.cameras, stride=2)
+    renderer = tool.SplatRenderer()
+    background = context.images.mean(dim=(1, 3, 4))
+    own = tool.own_view_renders(renderer, g, context.cameras, background)
+    b, v = context.images.shape[:2]
+    m = g.means.shape[1] // v  # view-major: view i's Gaussians are the i-th block of m
+    for view in range(v):
+        block = slice(view * m, (view + 1) * m)
+        alone = tool.dataclasses.replace(
+            g, means=g.means[:, block], quats=g.quats[:, block], scales=g.scales[:, block],
+            opacities=g.opacities[:, block], features={"rgb": g.features["rgb"][:, block]},
+            view_ids=g.view_ids[:, block], source_px=g.source_px[:, block],
+        )  # fmt: skip
+        ref = renderer(alone, context.cameras, channels=("rgb",), mode="RGB",
+                       backgrounds={"rgb": background[:, None].expand(-1, v, -1)}).features["rgb"][:, view]  # fmt: skip
+        assert torch.allclose(own[:, view], ref, atol=1e-5)
+    both = renderer(g, context.cameras, channels=("rgb",), mode="RGB",
+                    backgrounds={"rgb": background[:, None].expand(-1, v, -1)}).features["rgb"]  # fmt: skip
+    assert not torch.allclose(own, both, atol=1e-3)  # the other view's Gaussians do show in each view
+
+
 def test_model_rows_reproduce_the_models_render(tool, synth, tmp_path):
     from unisplat.data.datamodule import MultiViewDataModule
 
@@ -88,6 +111,7 @@ def test_model_rows_reproduce_the_models_render(tool, synth, tmp_path):
     # with no fit steps, the tool's render of G_app at C_final is the model's own context render
     assert rows["model Gaussians, fitted at C_final"] == pytest.approx(rows["model"], abs=1e-3)
     assert rows["true geometry, true cameras: fitted"] == pytest.approx(rows["true geometry, true cameras: start"])
+    assert math.isfinite(rows["model, own view's Gaussians"])
     assert result["scenes"] == 2
     assert json.loads((out / "render_ceiling.json").read_text())["psnr"] == rows
     assert "| model |" in (out / "render_ceiling.md").read_text()

@@ -12,6 +12,9 @@ all their parameters (means, log-scales, opacity and colour logits; Adam, L1, ``
 row                            Gaussians, cameras
 =============================  ==========================================================================
 model                          the checkpoint's G_app render at its C_final, as scored (no fit)
+model, own view's Gaussians    the same render of each context view from that view's Gaussians alone: the gap
+                               to ``model`` is what the other view's Gaussians, placed through the predicted
+                               pose and depth, cost the view
 model Gaussians, fitted        the checkpoint's G_app as the start, fitted at its own C_final
 true geometry, true cameras    one Gaussian per ``--stride``² pixels on the true depth, 1-pixel scales,
                                the pixel's colour; fitted at the dataset's cameras
@@ -130,6 +133,20 @@ def fit_gaussians(
     return before, after
 
 
+def own_view_renders(
+    renderer: SplatRenderer, gaussians: Gaussians, cameras: Cameras, background: Float[Tensor, "b 3"]
+) -> Float[Tensor, "b v 3 h w"]:
+    """Each view rendered from its own Gaussians only (``view_ids``; the others' opacity set to 0)."""
+    v = cameras.viewmats.shape[1]
+    backgrounds = {"rgb": background[:, None].expand(-1, v, -1)}
+    views = []
+    for view in range(v):
+        own = dataclasses.replace(gaussians, opacities=gaussians.opacities * (gaussians.view_ids == view))
+        rendered = renderer(own, cameras, channels=("rgb",), mode="RGB", backgrounds=backgrounds).features["rgb"]
+        views.append(rendered[:, view])
+    return torch.stack(views, dim=1)
+
+
 def one_camera(cameras: Cameras) -> Cameras:
     """Every view at the first view's camera (its own intrinsics kept)."""
     v = cameras.viewmats.shape[1]
@@ -175,6 +192,9 @@ def ceilings(
                 output = model(ctx.images)
             add("model", psnr(output.render_rgb.clamp(0, 1), ctx.images))
             bg = output.rgb_background if output.rgb_background is not None else torch.zeros_like(background)
+            with torch.no_grad():
+                own = own_view_renders(renderer, output.g_app, output.cameras_final, bg)
+            add("model, own view's Gaussians", psnr(own.clamp(0, 1), ctx.images))
             _, after = fit_gaussians(renderer, output.g_app, output.cameras_final, ctx.images, bg, steps)
             add("model Gaussians, fitted at C_final", after)
     return {
