@@ -44,6 +44,21 @@
 # all within the seed spread. tools/bench/render_ceiling.py on this config's checkpoint (29 val scenes, 100 fit
 # steps): the model renders 14.9 dB; free Gaussians from its G_app refitted at its own C_final reach 18.4 dB, true
 # geometry at the true cameras 27.8 dB, at one shared camera 15.9 dB.
+# Also rejected (issue 23, session 7; 420 steps, `unisplat verdict` on the 29 val scenes, 1 thread; this config at
+# seeds 0/1/2: context 14.9/15.1/15.1, target 14.1/14.3/14.2 dB, C_final rotation mean 23.4/24.8/24.2°, median
+# 11.7/13.5/11.3°): rgb_shortcut with G_app's scale capped (init/max 0.35/0.5 of its parent's) and G_geo's at one cell
+# footprint, the anchors' at 1.2× their parent's — seeds 0/1/2 15.5/14.7/15.3, 14.2/14.0/14.0 dB, median
+# 12.8/14.3/14.2°; the same without the G_geo/anchor caps 15.3/14.0 dB, 12.0°; those caps alone 15.1/14.3 dB, 15.8°;
+# no dual mask 15.5/14.2 dB, 13.8° (with the capped shortcut 15.8/14.1 dB, 11.6°; the mask stays, Table 5 ablates
+# it); a finer flow descriptor (12-px patches every 2 px, 3-px box blur, argmax matches) 15.2/14.2 dB, 19.1°, pooled
+# over 3×3 patches 14.9/14.2 dB, 14.9°; lambda_point 4.5 14.3/13.7 dB, 12.4°; lambda_recalib_depth 1.0 14.7/14.1 dB,
+# 15.1°. What bounds it, on the Table 5 grid's full seed-0 checkpoint: each context view rendered from its own
+# Gaussians alone scores 15.9 dB against 14.9 with both views' (tools/bench/render_ceiling.py; with the capped shortcut
+# 17.7 vs 15.8), so the other view's Gaussians, placed through the predicted pose, cost 1–2 dB; and the pose
+# (tools/bench/pose_ceiling.py, seeds 0/1/2, mean / median): identity 29.9 / 16.2°, C_final 23.4–24.8 / 11.3–13.5°, a
+# ridge read-out of the flow descriptor on 768 train pairs 25.1 / 11.1°, fine patch matches lifted with the true depth
+# 21.3 / 4.8°, with the model's rendered depth 24.3–25.7 / 8.9–10.6° — the camera heads take from the flow tokens
+# about what a linear read-out can, and the matches hold the pose only with a depth better than the model's.
 seed_everything: 0
 trainer:
   accelerator: cpu
