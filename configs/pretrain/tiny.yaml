@@ -53,7 +53,8 @@
 # it); a finer flow descriptor (12-px patches every 2 px, 3-px box blur, argmax matches) 15.2/14.2 dB, 19.1°, pooled
 # over 3×3 patches 14.9/14.2 dB, 14.9°; lambda_point 4.5 14.3/13.7 dB, 12.4°; lambda_recalib_depth 1.0 14.7/14.1 dB,
 # 15.1°; more capacity at the same 420 steps — width 144 (1.36× the step time) 15.0/14.1 dB, 11.6°, 6 encoder + 3
-# decoder blocks (1.26×) 15.1/14.3 dB, 14.3°. What bounds it, on the Table 5 grid's full seed-0 checkpoint: each context view rendered from its own
+# decoder blocks (1.26×) 15.1/14.3 dB, 14.3°; 3 context views in training (val keeps 2; 2.2× the step time) 14.9/14.2
+# dB, 12.7°, 2–3 views per batch (1.56×) 15.0/14.3 dB, 13.3°. What bounds it, on the Table 5 grid's full seed-0 checkpoint: each context view rendered from its own
 # Gaussians alone scores 15.9 dB against 14.9 with both views' (tools/bench/render_ceiling.py; with the capped shortcut
 # 17.7 vs 15.8), so the other view's Gaussians, placed through the predicted pose, cost 1–2 dB; and the pose
 # (tools/bench/pose_ceiling.py, seeds 0/1/2, mean / median): identity 29.9 / 16.2°, C_final 23.4–24.8 / 11.3–13.5°, a
