@@ -7,13 +7,14 @@
 #   unisplat fit --config configs/pretrain/tiny.yaml
 # Settings that make this budget learn (the paper config keeps the DESIGN defaults). "val" below = 8 validation
 # scenes after 300 steps, each setting added in turn; 10-minute numbers: tools/bench/learning_report.py (29 scenes):
-# - lambda_recalib_depth 0.1 (the first build's use_recalib_geom / lambda_recalib_geom): without a term tying G_app's rendered depth to the point
-#   head, the rendered depth drifts off the scene (median 0.9 → 3.4× the true depth in 300 steps), the
-#   occlusion test of L_recalib then accepts no pixel (valid fraction 0.05 → 0) and L_recalib does nothing.
+# - lambda_recalib_depth 0.1 (the first build's use_recalib_geom / lambda_recalib_geom): without a term tying
+#   G_app's rendered depth to the point head, the rendered depth drifts off the scene (median 0.9 → 3.4× the true
+#   depth in 300 steps), the occlusion test of L_recalib then accepts no pixel (valid fraction 0.05 → 0) and
+#   L_recalib does nothing.
 #   With it the rendered depth stays at 0.95–1.06× and the valid fraction at 0.3–0.6.
-# - view_flow (the first build's camera_flow): the camera heads alone never learn the relative pose here (their C_final rotation error
-#   equals the identity pose's to 0.01° after 600 pose-only steps; an early-fusion CNN does no better in
-#   1,400), so cross-view flow tokens hand them the patch matching (val rotation 32.2° → 29.1°).
+# - view_flow (the first build's camera_flow): the camera heads alone never learn the relative pose here (their
+#   C_final rotation error equals the identity pose's to 0.01° after 600 pose-only steps; an early-fusion CNN does
+#   no better in 1,400), so cross-view flow tokens hand them the patch matching (val rotation 32.2° → 29.1°).
 # - recalib_pose_grad false: the recalibration's camera gradient is ~25× L_pose's at initialisation and
 #   holds the cameras near the mean pose; with it detached the val rotation error is 25.2°.
 # - lambda_pose 50 (paper 10): val 25.2° → 23.6°; a 10-minute run reaches 23.2° (identity pose: 29.9°).
@@ -36,7 +37,8 @@
 # 15.4° against 15.1 / 13.2 dB, 13.7° with them (they help the pose).
 # Also rejected (issue 23, `unisplat verdict` on all 29 val scenes, 200 steps with total_steps 200, 1 thread,
 # load ~14): lr 2e-3 vs 1e-3 — context PSNR 13.9 vs 14.2 dB, target 12.3 vs 12.6 dB, C_final rotation median
-# 17.7° vs 16.7° (mean 26.6° vs 26.7°); worse at every logged val step (13.59 vs 13.89 dB at step 127), so lr stays 1e-3.
+# 17.7° vs 16.7° (mean 26.6° vs 26.7°); worse at every logged val step (13.59 vs 13.89 dB at step 127), so lr stays
+# 1e-3.
 # Also rejected (issue 23, session 6; 420 steps, seed 0, `unisplat verdict` on the 29 val scenes; this config: 14.9 /
 # 14.1 dB, C_final rotation 23.4° / 11.7° mean / median; seed 1: 15.1 / 14.3 dB, 24.8° / 13.5°): child heads'
 # max_scale_ratio 1.0 15.1 / 14.2 dB, 24.2° / 11.3°; batch 2 for 660 steps 15.1 / 14.1, 24.7° / 13.8°; rgb_shortcut
@@ -54,9 +56,10 @@
 # over 3×3 patches 14.9/14.2 dB, 14.9°; lambda_point 4.5 14.3/13.7 dB, 12.4°; lambda_recalib_depth 1.0 14.7/14.1 dB,
 # 15.1°; more capacity at the same 420 steps — width 144 (1.36× the step time) 15.0/14.1 dB, 11.6°, 6 encoder + 3
 # decoder blocks (1.26×) 15.1/14.3 dB, 14.3°; 3 context views in training (val keeps 2; 2.2× the step time) 14.9/14.2
-# dB, 12.7°, 2–3 views per batch (1.56×) 15.0/14.3 dB, 13.3°. What bounds it, on the Table 5 grid's full seed-0 checkpoint: each context view rendered from its own
-# Gaussians alone scores 15.9 dB against 14.9 with both views' (tools/bench/render_ceiling.py; with the capped shortcut
-# 17.7 vs 15.8), so the other view's Gaussians, placed through the predicted pose, cost 1–2 dB; and the pose
+# dB, 12.7°, 2–3 views per batch (1.56×) 15.0/14.3 dB, 13.3°. What bounds it, on the Table 5 grid's full seed-0
+# checkpoint: each context view rendered from its own Gaussians alone scores 15.9 dB against 14.9 with both views'
+# (tools/bench/render_ceiling.py; with the capped shortcut and no dual mask 17.7 vs 15.8), so the other view's
+# Gaussians, placed through the predicted pose, cost 1–2 dB; and the pose
 # (tools/bench/pose_ceiling.py, seeds 0/1/2, mean / median): identity 29.9 / 16.2°, C_final 23.4–24.8 / 11.3–13.5°, a
 # ridge read-out of the flow descriptor on 768 train pairs 25.1 / 11.1°, fine patch matches lifted with the true depth
 # 21.3 / 4.8°, with the model's rendered depth 24.3–25.7 / 8.9–10.6° — the camera heads take from the flow tokens
