@@ -118,7 +118,7 @@ def umeyama(
     a, b = src - mu_s, dst - mu_d
     U, D, Vt = torch.linalg.svd((w[:, None] * b).T @ a)
     sign = torch.ones(3, dtype=src.dtype, device=src.device)
-    sign[2] = torch.sign(torch.det(U @ Vt))
+    sign[2] = -1.0 if torch.det(U @ Vt) < 0 else 1.0  # flip the weakest axis rather than return a reflection
     R = U @ torch.diag(sign) @ Vt
     s = (D * sign).sum() / (w * a.square().sum(1)).sum().clamp_min(1e-12)
     return R, mu_d - s * R @ mu_s, s
