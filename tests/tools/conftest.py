@@ -21,3 +21,11 @@ def load_tool(name: str) -> ModuleType:
 @pytest.fixture(scope="session")
 def tool_loader():
     return load_tool
+
+
+@pytest.fixture(scope="session")
+def synth_2x2(tmp_path_factory) -> Path:
+    """A tiny synthetic set (2 train and 2 val scenes, 3 views, 32²) for the ceiling tools; read-only."""
+    from unisplat.data.synthetic import ensure_synthetic
+
+    return ensure_synthetic(tmp_path_factory.mktemp("tools_synth") / "synth", {"train": 2, "val": 2}, views=3, res=32)

@@ -7,7 +7,6 @@ import math
 import pytest
 import torch
 
-from unisplat.data.synthetic import ensure_synthetic
 from unisplat.geometry.camera import project, unproject_pixels
 from unisplat.geometry.rotation import so3_exp
 from unisplat.tasks.baselines import eval_datamodule
@@ -16,11 +15,6 @@ from unisplat.tasks.baselines import eval_datamodule
 @pytest.fixture(scope="module")
 def tool(tool_loader):
     return tool_loader("pose_ceiling")
-
-
-@pytest.fixture(scope="module")
-def synth(tmp_path_factory):
-    return ensure_synthetic(tmp_path_factory.mktemp("pc") / "synth", {"train": 2, "val": 2}, views=3, res=32)
 
 
 def _similarity(seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -68,8 +62,8 @@ def test_ridge_recovers_a_linear_map_and_picks_lambda_on_held_out_rows(tool):
         tool.fit_ridge(x[:2], y[:2])
 
 
-def test_true_matches_lifted_with_true_depth_give_the_true_relative_rotation(tool, synth):
-    dm = eval_datamodule(synth, "val", None, 2)
+def test_true_matches_lifted_with_true_depth_give_the_true_relative_rotation(tool, synth_2x2):
+    dm = eval_datamodule(synth_2x2, "val", None, 2)
     dm.setup("test")
     ctx = next(iter(dm.test_dataloader())).context()
     b, _, _, h, w = ctx.images.shape
@@ -89,8 +83,8 @@ def test_true_matches_lifted_with_true_depth_give_the_true_relative_rotation(too
         assert tool.rotation_errors(R[None], R_gt[i : i + 1]).item() < 1.0 and abs(s.item() - 1) < 0.05
 
 
-def test_main_writes_the_model_free_rows(tool, synth, tmp_path):
-    result = tool.main(["--data-root", str(synth), "--epochs", "3", "--batch", "2", "--iterations", "20",
+def test_main_writes_the_model_free_rows(tool, synth_2x2, tmp_path):
+    result = tool.main(["--data-root", str(synth_2x2), "--epochs", "3", "--batch", "2", "--iterations", "20",
                         "--out", str(tmp_path / "out")])  # fmt: skip
     rows = result["rotation_error_deg"]
     assert set(rows) == {
@@ -99,7 +93,7 @@ def test_main_writes_the_model_free_rows(tool, synth, tmp_path):
     assert all(r["pairs"] == rows["identity"]["pairs"] > 0 and math.isfinite(r["mean"]) for r in rows.values())
     assert result["train_pairs"] == 6 and result["ridge_lambda"] in tool.RIDGE_LAMBDAS
     # identity's error is the angle of the true relative rotation of each scored pair
-    dm = eval_datamodule(synth, "val", None, 8)
+    dm = eval_datamodule(synth_2x2, "val", None, 8)
     dm.setup("test")
     ctx = next(iter(dm.test_dataloader())).context()
     R = tool.relative_rotation(ctx.cameras.viewmats)
@@ -109,4 +103,4 @@ def test_main_writes_the_model_free_rows(tool, synth, tmp_path):
     assert saved["rotation_error_deg"] == rows
     assert "| identity |" in (tmp_path / "out" / "pose_ceiling.md").read_text()
     with pytest.raises(SystemExit):
-        tool.main(["--data-root", str(synth), "--threshold", "0"])
+        tool.main(["--data-root", str(synth_2x2), "--threshold", "0"])

@@ -3,13 +3,11 @@ context views at the true cameras but not at one camera, and its model rows repr
 
 import json
 import math
-from pathlib import Path
 
 import lightning as L
 import pytest
 import torch
 
-from unisplat.data.synthetic import ensure_synthetic
 from unisplat.geometry.camera import project
 from unisplat.losses import UniSplatObjective
 from unisplat.tasks import PretrainTask
@@ -18,20 +16,14 @@ from unisplat.tasks.baselines import eval_datamodule
 from models.tiny import tiny_model
 
 
-
 @pytest.fixture(scope="module")
 def tool(tool_loader):
     return tool_loader("render_ceiling")
 
 
 @pytest.fixture(scope="module")
-def synth(tmp_path_factory) -> Path:
-    return ensure_synthetic(tmp_path_factory.mktemp("rc") / "synth", {"train": 2, "val": 2}, views=3, res=32)
-
-
-@pytest.fixture(scope="module")
-def context(synth):
-    dm = eval_datamodule(synth, "val", None, 2)
+def context(synth_2x2):
+    dm = eval_datamodule(synth_2x2, "val", None, 2)
     dm.setup("test")
     return next(iter(dm.test_dataloader())).context()
 
@@ -92,10 +84,10 @@ def test_own_view_renders_match_rendering_each_views_gaussians_alone(tool, conte
     assert not torch.allclose(own, both, atol=1e-3)  # the other view's Gaussians do show in each view
 
 
-def test_model_rows_reproduce_the_models_render(tool, synth, tmp_path):
+def test_model_rows_reproduce_the_models_render(tool, synth_2x2, tmp_path):
     from unisplat.data.datamodule import MultiViewDataModule
 
-    data = MultiViewDataModule(root=str(synth), batch_size=2, image_size=(32, 32), n_context=2, batches_per_epoch=1)
+    data = MultiViewDataModule(root=str(synth_2x2), batch_size=2, image_size=(32, 32), n_context=2, batches_per_epoch=1)
     objective = UniSplatObjective(lambda_lpips=0.0)
     task = PretrainTask(tiny_model(teacher_sem_dim=64), objective, warmup_steps=1, total_steps=1)
     trainer = L.Trainer(accelerator="cpu", max_steps=1, limit_val_batches=0, logger=False, enable_progress_bar=False,
@@ -105,7 +97,7 @@ def test_model_rows_reproduce_the_models_render(tool, synth, tmp_path):
     trainer.save_checkpoint(ckpt)
 
     out = tmp_path / "rc"
-    result = tool.main(["--checkpoint", str(ckpt), "--data-root", str(synth), "--steps", "0", "--batch", "2",
+    result = tool.main(["--checkpoint", str(ckpt), "--data-root", str(synth_2x2), "--steps", "0", "--batch", "2",
                         "--out", str(out)])  # fmt: skip
     rows = result["psnr"]
     # with no fit steps, the tool's render of G_app at C_final is the model's own context render
