@@ -64,6 +64,20 @@
 # ridge read-out of the flow descriptor on 768 train pairs 25.1 / 11.1°, fine patch matches lifted with the true depth
 # 21.3 / 4.8°, with the model's rendered depth 24.3–25.7 / 8.9–10.6° — the camera heads take from the flow tokens
 # about what a linear read-out can, and the matches hold the pose only with a depth better than the model's.
+# Also rejected (issue 23, session 8; 420 steps, `unisplat verdict` on the 29 val scenes, 1 thread; this config at
+# seeds 0/1: context 14.9/15.1, target 14.1/14.3 dB, C_final rotation median 11.7/13.5°): an L1 term on a held-out
+# view (G_app rendered at the teacher's camera of the batch's target view, carried into the predicted frame as the
+# evaluation carries the true one; weight 1, the mean input colour behind it) 15.0/14.8, 14.3/14.1 dB, 12.2/14.3°
+# (black behind it 14.8 / 14.2 dB); with the capped shortcut 15.2 / 14.2 dB, with it and no dual mask 15.6/15.2,
+# 14.4/14.3 dB, 10.9/12.3°, with it and mask ratios 0.1 15.3 / 14.4 dB; MSE instead of L1 (weight 1 / 4) 14.9 /
+# 14.1 and 15.1 / 14.2 dB — within the seed spread. What bounds it (Table 5 grid's full seed-0 checkpoint): the
+# predicted context baseline is 0.16× the true one (median; the rendered depth 0.90×), and the model is consistent
+# with it — target views at depth-scaled cameras score 14.02 against 14.08 dB at baseline-scaled ones (32 scenes).
+# Trained and scored with the ground-truth cameras in place of C_coarse and C_final (tools/bench/camera_oracle.py;
+# the shipped network never reads a camera) this config reaches 15.6 / 15.0 dB (seed 0; the same run scored with its
+# own cameras 14.9 / 14.2) and the capped shortcut 16.3/16.0, 15.4/15.2 dB (seeds 0/1), about the demo's targets —
+# against 15.5/14.7, 14.2/14.0 dB trained and scored with its predicted cameras: with sharper Gaussians the
+# predicted pose is what holds the renders back, with this config's blurred ones less so.
 seed_everything: 0
 trainer:
   accelerator: cpu
