@@ -70,9 +70,13 @@
 # evaluation carries the true one; weight 1, the mean input colour behind it) 15.0/14.8, 14.3/14.1 dB, 12.2/14.3°
 # (black behind it 14.8 / 14.2 dB); with the capped shortcut 15.2 / 14.2 dB, with it and no dual mask 15.6/15.2,
 # 14.4/14.3 dB, 10.9/12.3°, with it and mask ratios 0.1 15.3 / 14.4 dB; MSE instead of L1 (weight 1 / 4) 14.9 /
-# 14.1 and 15.1 / 14.2 dB — within the seed spread. What bounds it (Table 5 grid's full seed-0 checkpoint): the
-# predicted context baseline is 0.16× the true one (median; the rendered depth 0.90×), and the model is consistent
-# with it — target views at depth-scaled cameras score 14.02 against 14.08 dB at baseline-scaled ones (32 scenes).
+# 14.1 and 15.1 / 14.2 dB — within the seed spread; a term on the predicted camera centres (1 − cos of the baseline
+# direction + |log| of its length against the teacher's, weight 1, both heads) 14.7 / 14.2 dB, rotation 30.3 / 19.6°
+# (worse than identity), the baseline 0.54× the true one but its direction no better (median error 53°, this
+# config 40°) — and with the capped shortcut 15.2 / 14.1 dB, 29.2 / 19.3°. What bounds it (Table 5 grid's full
+# seed-0 checkpoint): the predicted context baseline is 0.16× the true one (median; the rendered depth 0.90×), and
+# the model is consistent with it — target views at depth-scaled cameras score 14.02 against 14.08 dB at
+# baseline-scaled ones (32 scenes).
 # Trained and scored with the ground-truth cameras in place of C_coarse and C_final (tools/bench/camera_oracle.py;
 # the shipped network never reads a camera) this config reaches 15.6 / 15.0 dB (seed 0; the same run scored with its
 # own cameras 14.9 / 14.2) and the capped shortcut 16.3/16.0, 15.4/15.2 dB (seeds 0/1), about the demo's targets —
