@@ -59,10 +59,10 @@ class TrueCameraUniSplat(UniSplat):
 
     true_cameras: Cameras | None = None
 
-    def cameras_from(self, pose_enc: Float[Tensor, "b v 9"], head: str) -> Cameras:
+    def cameras_from(self, pose_enc: Float[Tensor, "b v 9"]) -> Cameras:
         cams = self.true_cameras
         if cams is None:
-            return super().cameras_from(pose_enc, head)
+            return super().cameras_from(pose_enc)
         if cams.viewmats.shape[:2] != pose_enc.shape[:2] or tuple(cams.hw) != self.image_size:
             raise ValueError(
                 f"TrueCameraUniSplat: true cameras for {tuple(cams.viewmats.shape[:2])} views at {cams.hw}, the "

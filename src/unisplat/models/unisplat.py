@@ -262,13 +262,13 @@ class UniSplat(nn.Module):
         enc = self.encoder(images, enc_mask)
         flow = self.view_flow(images) if self.camera_flow else (0.0, 0.0)
         cams_coarse = self.camera_coarse(enc.camera + flow[0])
-        cam_c = self.cameras_from(cams_coarse[-1], "coarse")
+        cam_c = self.cameras_from(cams_coarse[-1])
         g_geo, _ = self.gaussian_coarse(enc.gaussian, cam_c.viewmats, cam_c.Ks, hw)
         importance = self.importance_map(g_geo, cam_c)
         dec_mask = self.decoder_mask(importance, enc_mask)
         dec = self.decoder(enc, enc_mask | dec_mask)
         cams_final = self.camera_final(dec.camera + flow[1])
-        cam_f = self.cameras_from(cams_final[-1], "final")
+        cam_f = self.cameras_from(cams_final[-1])
         g_anchor, anchor_latent = self.gaussian_anchor(self.local_gaussian_tokens(dec), g_geo)
         g_sem, g_app = self.fine_gaussians(g_anchor, anchor_latent)
         if self.rgb_shortcut:
@@ -300,10 +300,10 @@ class UniSplat(nn.Module):
             rgb_background=background,
         )
 
-    def cameras_from(self, pose_enc: Float[Tensor, "b v 9"], head: str) -> Cameras:
-        """C_coarse (``head="coarse"``) or C_final (``"final"``): the head's last pose encoding decoded at the input
-        size. The one place the forward pass turns encodings into cameras, so a ceiling study can put other cameras
-        there in a subclass (``tools/bench/camera_oracle.py`` puts the ground-truth ones)."""
+    def cameras_from(self, pose_enc: Float[Tensor, "b v 9"]) -> Cameras:
+        """C_coarse or C_final: a camera head's last pose encoding decoded at the input size. The one place the
+        forward pass turns encodings into cameras, so a ceiling study can put other cameras there in a subclass
+        (``tools/bench/camera_oracle.py`` puts the ground-truth ones)."""
         return decode_cameras(pose_enc, self.image_size)
 
     def render_background(self, images: Float[Tensor, "b v 3 h w"], mask_seed: int | None) -> Tensor | None:
