@@ -72,6 +72,7 @@ def test_two_steps_of_the_tiny_config_write_every_row(oracle, synth_2x2, tmp_pat
         "--steps", "2", "--out", str(tmp_path), "--set", f"data.init_args.root={synth_2x2}",
         "--set", f"data.init_args.image_size={size}", "--set", f"model.init_args.model.init_args.image_size={size}",
         "--set", "data.init_args.synthetic=null",
+        "--set", "model.init_args.model.init_args.encoder.init_args.gaussian_grid=[4,4]",  # whole 8-px patches at 32²
     ])  # fmt: skip
     assert result["train"]["steps"] == 2
     rows = json.loads((tmp_path / "camera_oracle.json").read_text())["rows"]

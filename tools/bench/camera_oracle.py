@@ -32,7 +32,6 @@ split's evaluation index; target views are rendered at their ground-truth poses 
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import sys
 import time
@@ -90,26 +89,14 @@ def as_true_camera_model(model: UniSplat) -> TrueCameraUniSplat:
 
 def train(config: Path, steps: int, out: Path, overrides: list[str], seed: int) -> dict[str, Any]:
     """``unisplat fit`` of ``config`` for ``steps`` steps with the true cameras; returns its checkpoint and timing."""
-    from lightning.pytorch.cli import LightningCLI
+    from unisplat.cli import make_cli
 
-    from unisplat.cli import TASK_MODULES
-
-    for name in TASK_MODULES:
-        importlib.import_module(name)
-    args = [
+    cli = make_cli([
         "--config", str(config), f"--seed_everything={seed}", f"--trainer.max_steps={steps}", "--trainer.max_time=null",
         f"--model.init_args.total_steps={steps}", f"--trainer.default_root_dir={out}",
         f"--trainer.logger.init_args.save_dir={out}", "--trainer.logger.init_args.name=train",
         "--trainer.enable_progress_bar=false", *[f"--{o}" for o in overrides],
-    ]  # fmt: skip
-    argv, sys.argv = sys.argv, sys.argv[:1]  # the CLI parses `args`; this script's own argv is not for it
-    try:
-        cli = LightningCLI(
-            model_class=None, datamodule_class=None, subclass_mode_model=True, subclass_mode_data=True, args=args,
-            run=False, auto_configure_optimizers=False, save_config_kwargs={"overwrite": True},
-        )  # fmt: skip
-    finally:
-        sys.argv = argv
+    ], run=False)  # fmt: skip
     if type(cli.model) is not PretrainTask or type(cli.model.model) is not UniSplat:
         raise TypeError(
             f"camera_oracle: {config} must build a PretrainTask of a UniSplat, got {type(cli.model).__name__}"
