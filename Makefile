@@ -7,13 +7,20 @@ ARCH   := $(shell uname -m)
 # torch wheels: on x86_64 the machine serves torch 2.14.1 locally; on aarch64 the CPU build 2.9.1.
 ifeq ($(ARCH),aarch64)
 TORCH  := torch==2.9.1 torchvision==0.24.1
+TORCH_GB := 2
 else
 TORCH  := torch==2.14.1 torchvision==0.29.1
+TORCH_GB := 7
 endif
 
 .PHONY: install demo test test-all bench clean
 
 $(VENV)/.installed: pyproject.toml
+	@# torch's wheels fill TORCH_GB of disk: say so up front instead of pip's mid-install 'No space left on device'.
+	@test -x $(PY) && $(PY) -c 'import torch' 2>/dev/null || { \
+	  free=$$(df -Pk . | awk 'NR == 2 {print int($$4 / 1048576)}'); \
+	  test "$$free" -ge $(TORCH_GB) || { echo "make install: $(TORCH) needs about $(TORCH_GB) GB free disk" \
+	    "in $$(pwd), only $$free GB are free; free some space and run make again" >&2; exit 1; }; }
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q $(TORCH)
