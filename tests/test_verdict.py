@@ -23,7 +23,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_the_verdict_of_a_two_step_checkpoint(tmp_path):
     from unisplat.data.datamodule import MultiViewDataModule
 
-    synth = ensure_synthetic(tmp_path / "synth", {"train": 3, "val": 2}, views=3, res=32)
+    # 48² shards, a 32² model: the verdict scores the checkpoint at its own size without being told
+    synth = ensure_synthetic(tmp_path / "synth", {"train": 3, "val": 2}, views=3, res=48)
     data = MultiViewDataModule(root=str(synth), batch_size=2, image_size=(32, 32), n_context=2, batches_per_epoch=2)
     task = PretrainTask(tiny_model(teacher_sem_dim=64), UniSplatObjective(lambda_lpips=0.0), warmup_steps=1, total_steps=2)
     ckpt_dir = tmp_path / "run" / "version_0" / "checkpoints"
@@ -39,6 +40,7 @@ def test_the_verdict_of_a_two_step_checkpoint(tmp_path):
     report = json.loads((tmp_path / "run" / "version_0" / "verdict" / "verdict.json").read_text())
     rows = report["comparison"]
     assert len(rows) == 10 and report["split"] == "val" and report["model"]["num_scenes"] == 2
+    assert report["image_size"] == [32, 32]
     metrics = [r["metric"] for r in rows]
     assert metrics[:2] == ["context-view PSNR (dB) ↑", "target-view PSNR (dB) ↑"]
     # one protocol pass scores both depth alignments: they differ (the unaligned baseline is the training median)

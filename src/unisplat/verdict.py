@@ -45,7 +45,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("checkpoint", help="a pretraining checkpoint (.ckpt), e.g. runs/pretrain_tiny/version_0/checkpoints/last.ckpt")
     parser.add_argument("--data-root", default="data/synth", help="the synthetic set (its train split gives the baselines' constants)")
     parser.add_argument("--split", default="val", help="the split scored (default val; the test split stays unseen while tuning)")
-    parser.add_argument("--image-size", type=int, nargs=2, default=None, help="resize the views to H W (default: the shards' size)")
+    parser.add_argument("--image-size", type=int, nargs=2, default=None, help="resize the views to H W (default: the checkpoint's image_size, the only size its model takes)")
     parser.add_argument("--batch", type=int, default=8, help="evaluation batch size")
     parser.add_argument("--scenes", type=int, default=None,
                         help="score only the first N scenes of the split's evaluation_index.json (default: all)")
@@ -62,18 +62,21 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
 
     from unisplat.data.shards import read_index  # late: `unisplat verdict --help` stays quick
+    from unisplat.models.unisplat import load_unisplat
     from unisplat.tasks.baselines import (
         baselines, comparison_rows, eval_datamodule, model_scores, protocol, training_constants,
     )  # fmt: skip
 
     start = time.perf_counter()
+    if args.image_size is None:  # score the model at its own size (a 32² checkpoint of 64² shards: resize to 32²)
+        args.image_size = [int(x) for x in load_unisplat(str(ckpt)).image_size]
     dm = lambda: eval_datamodule(root, args.split, args.image_size, args.batch, scenes=args.scenes, out=out)  # noqa: E731
     results = protocol(str(ckpt), dm(), out / "protocol", pnp=args.pnp)
     base = baselines(dm(), training_constants(root), len(read_index(root / args.split)["classes"]))
     model = model_scores(results)
     rows = comparison_rows(model, base)
     report = _finite({"schema": "unisplat-verdict-v1", "checkpoint": str(ckpt), "split": args.split,
-                      "model": model, "baseline": base, "comparison": rows,
+                      "image_size": list(args.image_size), "model": model, "baseline": base, "comparison": rows,
                       "seconds": round(time.perf_counter() - start, 1)})  # fmt: skip
     markdown = verdict_markdown(rows, str(ckpt), args.split, model["num_scenes"])
     write_text_atomic(out / "verdict.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
