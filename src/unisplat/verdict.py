@@ -45,7 +45,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("checkpoint", help="a pretraining checkpoint (.ckpt), e.g. runs/pretrain_tiny/version_0/checkpoints/last.ckpt")
     parser.add_argument("--data-root", default="data/synth", help="the synthetic set (its train split gives the baselines' constants)")
     parser.add_argument("--split", default="val", help="the split scored (default val; the test split stays unseen while tuning)")
-    parser.add_argument("--image-size", type=int, nargs=2, default=None, help="resize the views to H W (default: the checkpoint's image_size, the only size its model takes)")
+    parser.add_argument("--image-size", type=int, nargs=2, default=None,
+                        help="resize the views to H W (default: the checkpoint's image_size, the only size it takes)")
     parser.add_argument("--batch", type=int, default=8, help="evaluation batch size")
     parser.add_argument("--scenes", type=int, default=None,
                         help="score only the first N scenes of the split's evaluation_index.json (default: all)")
