@@ -62,6 +62,29 @@ def test_fit_recovers_the_views_at_true_cameras_but_not_at_one(tool, context):
     assert torch.equal(start.means, again.means) and torch.equal(start.features["rgb"], again.features["rgb"])
 
 
+def test_a_group_fit_moves_only_that_group(tool, context):
+    """Grey colours on the true geometry: fitting the colours alone recovers much of the views, fitting the means
+    alone far less (their colours stay grey); an unknown group is refused."""
+    torch.manual_seed(0)
+    renderer = tool.SplatRenderer()
+    start = tool.true_geometry(context.images, context.depth, context.cameras, stride=2)
+    grey = tool.dataclasses.replace(start, features={"rgb": torch.full_like(start.features["rgb"], 0.5)})
+    background = context.images.mean(dim=(1, 3, 4))
+    before, colours = tool.fit_gaussians(renderer, grey, context.cameras, context.images, background, 40, ("rgb",))
+    _, means = tool.fit_gaussians(renderer, grey, context.cameras, context.images, background, 40, ("means",))
+    assert colours.mean() > before.mean() + 3.0
+    assert colours.mean() > means.mean() + 2.0
+    with pytest.raises(ValueError, match="subset of"):
+        tool.fit_gaussians(renderer, grey, context.cameras, context.images, background, 1, ("rotations",))
+
+
+def test_block_means_average_each_block(tool):
+    images = torch.rand(2, 3, 3, 8, 8)
+    whole = tool.block_means(images, 1)
+    assert torch.allclose(whole, images.mean(dim=(-1, -2), keepdim=True).expand_as(images), atol=1e-6)
+    assert torch.allclose(tool.block_means(images, 8), images, atol=1e-6)  # one block per pixel: the image
+
+
 def test_own_view_renders_match_rendering_each_views_gaussians_alone(tool, context):
     g = tool.true_geometry(context.images, context.depth, context.cameras, stride=2)
     renderer = tool.SplatRenderer()
@@ -104,6 +127,9 @@ def test_model_rows_reproduce_the_models_render(tool, synth_2x2, tmp_path):
     assert rows["model Gaussians, fitted at C_final"] == pytest.approx(rows["model"], abs=1e-3)
     assert rows["true geometry, true cameras: fitted"] == pytest.approx(rows["true geometry, true cameras: start"])
     assert math.isfinite(rows["model, own view's Gaussians"])
+    for group in tool.FIT_GROUPS:  # no steps: every one-group fit is the model's render too
+        assert rows[f"model Gaussians, only {group} fitted"] == pytest.approx(rows["model"], abs=1e-3)
+    assert rows["image block means, 16×16"] > rows["image block means, 4×4"]
     assert result["scenes"] == 2
     assert json.loads((out / "render_ceiling.json").read_text())["psnr"] == rows
     assert "| model |" in (out / "render_ceiling.md").read_text()

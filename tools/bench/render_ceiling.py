@@ -16,6 +16,10 @@ model, own view's Gaussians    the same render of each context view from that vi
                                to ``model`` is what the other view's Gaussians, placed through the predicted
                                pose and depth, cost the view
 model Gaussians, fitted        the checkpoint's G_app as the start, fitted at its own C_final
+model Gaussians, only X fitted the same start with one parameter group fitted (X: rgb, opacity, scales or
+                               means) and the rest as predicted: which group holds the render back most
+image block means, n×n         each view's mean colour over an n×n grid of blocks, bilinearly upsampled (no
+                               Gaussians): the level a render that resolves only n×n blocks reaches
 true geometry, true cameras    one Gaussian per ``--stride``² pixels on the true depth, 1-pixel scales,
                                the pixel's colour; fitted at the dataset's cameras
 true geometry, one camera      the same start, but every view rendered at the first view's camera
@@ -54,6 +58,8 @@ ROOT = Path(__file__).resolve().parents[2]
 IDENTITY_QUAT = (1.0, 0.0, 0.0, 0.0)  # wxyz
 LOGIT_EPS = 1e-3
 LR = {"logits": 0.05, "log_scales": 0.01, "means": 0.002}  # Adam step sizes per parameter group
+FIT_GROUPS = ("rgb", "opacity", "scales", "means")  # what fit_gaussians can fit (rotations stay as they start)
+BLOCK_GRIDS = (4, 8, 16)  # the image block-mean reference rows
 
 
 def true_geometry(
@@ -99,18 +105,23 @@ def fit_gaussians(
     images: Float[Tensor, "b v 3 h w"],
     background: Float[Tensor, "b 3"],
     steps: int,
+    groups: tuple[str, ...] = FIT_GROUPS,
 ) -> tuple[Float[Tensor, "b v"], Float[Tensor, "b v"]]:
-    """Fit every parameter of ``start`` (means, log-scales, opacity and colour logits) to ``images`` rendered at
-    ``cameras``: ``steps`` Adam steps on the L1 error. Returns the per-view PSNR before and after the fit."""
-    rgb = torch.logit(start.features["rgb"].detach().float().clamp(LOGIT_EPS, 1 - LOGIT_EPS)).requires_grad_()
-    opacity = torch.logit(start.opacities.detach().float().clamp(LOGIT_EPS, 1 - LOGIT_EPS)).requires_grad_()
-    log_scales = start.scales.detach().float().clamp_min(1e-8).log().requires_grad_()
-    means = start.means.detach().float().clone().requires_grad_()
-    optimiser = torch.optim.Adam([
-        {"params": [rgb, opacity], "lr": LR["logits"]},
-        {"params": [log_scales], "lr": LR["log_scales"]},
-        {"params": [means], "lr": LR["means"]},
-    ])  # fmt: skip
+    """Fit the ``groups`` of ``start``'s parameters (colour and opacity logits, log-scales, means; all by default)
+    to ``images`` rendered at ``cameras``: ``steps`` Adam steps on the L1 error; the other groups keep their start
+    values. Returns the per-view PSNR before and after the fit."""
+    unknown = sorted(set(groups) - set(FIT_GROUPS))
+    if unknown or not groups:
+        raise ValueError(f"fit_gaussians: groups must be a non-empty subset of {FIT_GROUPS}, got {groups}")
+    rgb = torch.logit(start.features["rgb"].detach().float().clamp(LOGIT_EPS, 1 - LOGIT_EPS))
+    opacity = torch.logit(start.opacities.detach().float().clamp(LOGIT_EPS, 1 - LOGIT_EPS))
+    log_scales = start.scales.detach().float().clamp_min(1e-8).log()
+    means = start.means.detach().float().clone()
+    fitted = {"rgb": (rgb, LR["logits"]), "opacity": (opacity, LR["logits"]), "scales": (log_scales, LR["log_scales"]),
+              "means": (means, LR["means"])}  # fmt: skip
+    optimiser = torch.optim.Adam(
+        [{"params": [fitted[g][0].requires_grad_()], "lr": fitted[g][1]} for g in FIT_GROUPS if g in groups]
+    )
     v = images.shape[1]
     backgrounds = {"rgb": background[:, None].expand(-1, v, -1)}
 
@@ -145,6 +156,14 @@ def own_view_renders(
         rendered = renderer(own, cameras, channels=("rgb",), mode="RGB", backgrounds=backgrounds).features["rgb"]
         views.append(rendered[:, view])
     return torch.stack(views, dim=1)
+
+
+def block_means(images: Float[Tensor, "b v 3 h w"], grid: int) -> Float[Tensor, "b v 3 h w"]:
+    """Each view's mean colour over a ``grid``×``grid`` array of blocks, bilinearly upsampled to the view's size."""
+    flat = images.flatten(0, 1)
+    pooled = torch.nn.functional.adaptive_avg_pool2d(flat, grid)
+    up = torch.nn.functional.interpolate(pooled, size=images.shape[-2:], mode="bilinear", align_corners=False)
+    return up.reshape_as(images)
 
 
 def one_camera(cameras: Cameras) -> Cameras:
@@ -187,6 +206,8 @@ def ceilings(
         add("true geometry, true cameras: fitted", after)
         _, after = fit_gaussians(renderer, start, one_camera(ctx.cameras), ctx.images, background, steps)
         add("true geometry, one camera: fitted", after)
+        for grid in BLOCK_GRIDS:
+            add(f"image block means, {grid}×{grid}", psnr(block_means(ctx.images, grid).clamp(0, 1), ctx.images))
         if model is not None:
             with torch.no_grad():
                 output = model(ctx.images)
@@ -197,6 +218,9 @@ def ceilings(
             add("model, own view's Gaussians", psnr(own.clamp(0, 1), ctx.images))
             _, after = fit_gaussians(renderer, output.g_app, output.cameras_final, ctx.images, bg, steps)
             add("model Gaussians, fitted at C_final", after)
+            for group in FIT_GROUPS:
+                _, after = fit_gaussians(renderer, output.g_app, output.cameras_final, ctx.images, bg, steps, (group,))
+                add(f"model Gaussians, only {group} fitted", after)
     return {
         "split": split, "scenes": n_scenes, "steps": steps, "stride": stride, "checkpoint": checkpoint,
         "gaussians_per_view_true_geometry": None if not n_scenes else start.means.shape[1] // ctx.images.shape[1],
