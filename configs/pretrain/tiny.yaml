@@ -88,7 +88,8 @@
 # lambda_point 0 and lambda_sem 0 15.0 / 14.2 dB (depth AbsRel 40.7%, the constant's 41.3%); gradient_clip_val 1.0
 # 14.9 / 14.2 dB, 13.9°; G_app init_opacity 0.8 15.2 / 14.2 dB, 13.0° (with G_sem's 0.8 and G_app init_scale_ratio 0.5
 # 14.9 / 14.3 dB, 11.9°) — all within the seed spread; a convolutional stem for the patch embedding (three 3×3
-# stride-2 convolutions of 32 channels with GELU, then 1×1 to the width) 13.67/12.86, 13.13/12.69 dB. Resolution (patch 4 at 32², 6 at 48², the same 8×8 grids; the
+# stride-2 convolutions of 32 channels with GELU, then 1×1 to the width) 13.67/12.86, 13.13/12.69 dB.
+# Resolution (patch 4 at 32², 6 at 48², the same 8×8 grids; the
 # mean-colour baselines rise to 13.75 / 13.63 dB at 32²): 32² 16.51/16.19, 15.43/15.21 dB (+2.76/+2.44, +1.80/+1.58),
 # with lambda_point 0.5 16.62/16.35, 15.46/15.31 dB (+2.87/+2.60, +1.83/+1.68), the same for 600 steps 16.39 / 15.36;
 # 48² 15.88 / 14.81 dB (+2.46 / +1.52) — still short of +3 dB on the context views, and every downstream tiny config
