@@ -135,3 +135,20 @@ def test_a_checkpoint_is_scored_end_to_end(report, synth, tmp_path):
         assert result["model"]["depth_rel"][f"{which}/none"] == pytest.approx(
             separate.results["source"]["depth"][which]["rel"], rel=1e-6
         )
+
+
+def test_train_runs_the_unisplat_fit_cli(report, tmp_path, monkeypatch):
+    """``train`` builds its run with unisplat.cli.make_cli (the CLI of ``unisplat fit``): tiny.yaml shrunk by the
+    reliability tests' small.yaml, 4 steps, its checkpoint and metrics.csv written where the report reads them."""
+    import unisplat.cli
+
+    root = Path(__file__).resolve().parents[2]
+    built = []
+    make_cli = unisplat.cli.make_cli
+    monkeypatch.setattr(unisplat.cli, "make_cli", lambda *a, **k: built.append(make_cli(*a, **k)) or built[-1])
+    small = root / "tests" / "reliability" / "small.yaml"
+    run = report.train(root / "configs" / "pretrain" / "tiny.yaml", 120.0, tmp_path / "run",
+                       [f"config={small}", f"data.init_args.root={tmp_path / 'synth'}"])  # fmt: skip
+    assert len(built) == 1 and "nonfinite_guard" in built[0].config  # the guard rides on every unisplat fit
+    assert run["steps"] == 4 and Path(run["checkpoint"]).is_file() and Path(run["metrics_csv"]).is_file()
+    assert run["image_size"] == [32, 32] and run["data_root"] == str(tmp_path / "synth")

@@ -35,11 +35,9 @@ from __future__ import annotations
 
 import argparse
 import csv
-import importlib
 import json
 import math
 import os
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -103,13 +101,12 @@ class WallClockSchedule(L.Callback):
 
 
 def train(config: Path, seconds: float, out: Path, overrides: list[str]) -> dict[str, Any]:
-    """``unisplat fit`` of ``config`` for ``seconds`` of wall time; returns checkpoint, metrics.csv and timing."""
-    from lightning.pytorch.cli import LightningCLI
+    """``unisplat fit`` of ``config`` for ``seconds`` of wall time; returns checkpoint, metrics.csv and timing.
 
-    from unisplat.cli import TASK_MODULES
+    Trains through :func:`unisplat.cli.make_cli`, the CLI ``unisplat fit`` is (its non-finite guard, config
+    check, resume state and safe checkpoint IO included), not a second, bare LightningCLI."""
+    from unisplat.cli import make_cli
 
-    for name in TASK_MODULES:
-        importlib.import_module(name)
     s = int(round(seconds))
     args = [
         "--config", str(config), f"--trainer.max_time=00:{s // 3600:02d}:{s % 3600 // 60:02d}:{s % 60:02d}",
@@ -117,14 +114,7 @@ def train(config: Path, seconds: float, out: Path, overrides: list[str]) -> dict
         "--trainer.logger.init_args.name=train", "--trainer.enable_progress_bar=false",
         *[f"--{o}" for o in overrides],
     ]  # fmt: skip
-    argv, sys.argv = sys.argv, sys.argv[:1]  # the CLI parses `args`; this script's own argv is not for it
-    try:
-        cli = LightningCLI(
-            model_class=None, datamodule_class=None, subclass_mode_model=True, subclass_mode_data=True, args=args,
-            run=False, auto_configure_optimizers=False, save_config_kwargs={"overwrite": True},
-        )  # fmt: skip
-    finally:
-        sys.argv = argv
+    cli = make_cli(args, run=False)
     cli.trainer.callbacks.append(WallClockSchedule(seconds))
     load_before, start = os.getloadavg(), time.perf_counter()
     cli.trainer.fit(cli.model, datamodule=cli.datamodule)
