@@ -93,9 +93,12 @@
 # mean-colour baselines rise to 13.75 / 13.63 dB at 32²): 32² 16.51/16.19, 15.43/15.21 dB (+2.76/+2.44, +1.80/+1.58),
 # with lambda_point 0.5 16.62/16.35, 15.46/15.31 dB (+2.87/+2.60, +1.83/+1.68), the same for 600 steps 16.39 / 15.36;
 # 48² 15.88 / 14.81 dB (+2.46 / +1.52) — still short of +3 dB on the context views, and every downstream tiny config
-# (built on this network at 64²) would have to follow, so the resolution stays. What bounds it: trained on L_rgb
-# alone with the true cameras (tools/bench/camera_oracle.py, every other weight 0) the renders reach 15.70 / 15.12 dB,
-# as with the full objective (15.58 / 15.02): the other terms do not crowd out the appearance; without the dual mask
+# (built on this network at 64²) would have to follow, so the resolution stays. But 32² with lambda_point 0.5 and
+# no dual mask (enc_mask, dec_mask none) reaches 17.16/17.05, 15.43/15.32 dB (+3.41/+3.30, +1.80/+1.69; rotation
+# median 13.7/11.4°): the demo's two targets at seeds 0/1 on val. Adopting it moves the downstream tiny configs to
+# 32² and leaves Table 5's dual-mask row nothing to remove, so it waits for that change. What bounds it: trained on
+# L_rgb alone with the true cameras (tools/bench/camera_oracle.py, every other weight 0) the renders reach 15.70 /
+# 15.12 dB, as with the full objective (15.58 / 15.02): the other terms do not crowd out the appearance; without the dual mask
 # 16.23 / 15.44, and for 1,000 steps instead of 420 16.04 / 15.25 — more steps do not lift it. On the Table 5 grid's
 # full seed-0 checkpoint (tools/bench/render_ceiling.py, 8 val scenes) the render (14.78 dB) sits below the images'
 # 4×4 block means (15.47; 8×8 16.81, 16×16 18.69), and 100 Adam steps on one G_app parameter group at its C_final
