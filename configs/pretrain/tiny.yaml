@@ -98,8 +98,8 @@
 # median 13.7/11.4°): the demo's two targets at seeds 0/1 on val. Adopting it moves the downstream tiny configs to
 # 32² and leaves Table 5's dual-mask row nothing to remove, so it waits for that change. What bounds it: trained on
 # L_rgb alone with the true cameras (tools/bench/camera_oracle.py, every other weight 0) the renders reach 15.70 /
-# 15.12 dB, as with the full objective (15.58 / 15.02): the other terms do not crowd out the appearance; without the dual mask
-# 16.23 / 15.44, and for 1,000 steps instead of 420 16.04 / 15.25 — more steps do not lift it. On the Table 5 grid's
+# 15.12 dB, as with the full objective (15.58 / 15.02): the other terms do not crowd out the appearance; without the
+# dual mask 16.23 / 15.44, and for 1,000 steps instead of 420 16.04 / 15.25 — more steps do not lift it. On the Table 5 grid's
 # full seed-0 checkpoint (tools/bench/render_ceiling.py, 8 val scenes) the render (14.78 dB) sits below the images'
 # 4×4 block means (15.47; 8×8 16.81, 16×16 18.69), and 100 Adam steps on one G_app parameter group at its C_final
 # lift it to 16.18 (rgb), 15.83 (opacity), 15.99 (scales), 15.47 (means), 17.80 (all): no one part of the Gaussian
