@@ -82,28 +82,27 @@
 # own cameras 14.9 / 14.2) and the capped shortcut 16.3/16.0, 15.4/15.2 dB (seeds 0/1), about the demo's targets —
 # against 15.5/14.7, 14.2/14.0 dB trained and scored with its predicted cameras: with sharper Gaussians the
 # predicted pose is what holds the renders back, with this config's blurred ones less so.
-# Also rejected (issue 23, session 9; 420 steps, `unisplat verdict` on the 29 val scenes, 1 thread; this config at
-# seeds 0/1: context 14.9/15.1, target 14.1/14.3 dB, C_final rotation median 11.7/13.5°): lambda_point 0.5 (L_geo is
-# ~88% of L_total here, L_rgb ~5%) 15.2/15.0, 14.3/14.2 dB, 14.7/12.5°; lambda_point 0.15 15.2 / 14.3 dB, 12.8°;
-# lambda_point 0 and lambda_sem 0 15.0 / 14.2 dB (depth AbsRel 40.7%, the constant's 41.3%); gradient_clip_val 1.0
-# 14.9 / 14.2 dB, 13.9°; G_app init_opacity 0.8 15.2 / 14.2 dB, 13.0° (with G_sem's 0.8 and G_app init_scale_ratio 0.5
-# 14.9 / 14.3 dB, 11.9°) — all within the seed spread; a convolutional stem for the patch embedding (three 3×3
-# stride-2 convolutions of 32 channels with GELU, then 1×1 to the width) 13.67/12.86, 13.13/12.69 dB.
-# Resolution (patch 4 at 32², 6 at 48², the same 8×8 grids; the
-# mean-colour baselines rise to 13.75 / 13.63 dB at 32²): 32² 16.51/16.19, 15.43/15.21 dB (+2.76/+2.44, +1.80/+1.58),
-# with lambda_point 0.5 16.62/16.35, 15.46/15.31 dB (+2.87/+2.60, +1.83/+1.68), the same for 600 steps 16.39 / 15.36;
-# 48² 15.88 / 14.81 dB (+2.46 / +1.52) — still short of +3 dB on the context views, and every downstream tiny config
-# (built on this network at 64²) would have to follow, so the resolution stays. But 32² with lambda_point 0.5 and
-# no dual mask (enc_mask, dec_mask none) reaches 17.16/17.05, 15.43/15.32 dB (+3.41/+3.30, +1.80/+1.69; rotation
-# median 13.7/11.4°): the demo's two targets at seeds 0/1 on val. Adopting it moves the downstream tiny configs to
-# 32² and leaves Table 5's dual-mask row nothing to remove, so it waits for that change. What bounds it: trained on
-# L_rgb alone with the true cameras (tools/bench/camera_oracle.py, every other weight 0) the renders reach 15.70 /
-# 15.12 dB, as with the full objective (15.58 / 15.02): the other terms do not crowd out the appearance; without the
-# dual mask 16.23 / 15.44, and for 1,000 steps instead of 420 16.04 / 15.25 — more steps do not lift it. On the Table 5 grid's
-# full seed-0 checkpoint (tools/bench/render_ceiling.py, 8 val scenes) the render (14.78 dB) sits below the images'
-# 4×4 block means (15.47; 8×8 16.81, 16×16 18.69), and 100 Adam steps on one G_app parameter group at its C_final
-# lift it to 16.18 (rgb), 15.83 (opacity), 15.99 (scales), 15.47 (means), 17.80 (all): no one part of the Gaussian
-# heads is the bottleneck.
+# Also rejected (issue 23, session 9; 420 steps, `unisplat verdict` on the 29 val scenes, 1 thread; this config at seeds
+# 0/1: context 14.9/15.1, target 14.1/14.3 dB, C_final rotation median 11.7/13.5°): lambda_point 0.5 (L_geo is ~88% of
+# L_total here, L_rgb ~5%) 15.2/15.0, 14.3/14.2 dB, 14.7/12.5°; lambda_point 0.15 15.2 / 14.3 dB, 12.8°; lambda_point 0
+# and lambda_sem 0 15.0 / 14.2 dB (depth AbsRel 40.7%, the constant's 41.3%); gradient_clip_val 1.0 14.9 / 14.2 dB,
+# 13.9°; G_app init_opacity 0.8 15.2 / 14.2 dB, 13.0° (with G_sem's 0.8 and G_app init_scale_ratio 0.5 14.9 / 14.3 dB,
+# 11.9°) — all within the seed spread; a convolutional stem for the patch embedding (three 3×3 stride-2 convolutions of
+# 32 channels with GELU, then 1×1 to the width) 13.67/12.86, 13.13/12.69 dB. Resolution (patch 4 at 32², 6 at 48², the
+# same 8×8 grids; the mean-colour baselines rise to 13.75 / 13.63 dB at 32²): 32² 16.51/16.19, 15.43/15.21 dB
+# (+2.76/+2.44, +1.80/+1.58), with lambda_point 0.5 16.62/16.35, 15.46/15.31 dB (+2.87/+2.60, +1.83/+1.68), the same for
+# 600 steps 16.39 / 15.36; 48² 15.88 / 14.81 dB (+2.46 / +1.52) — still short of +3 dB on the context views, and every
+# downstream tiny config (built on this network at 64²) would have to follow, so the resolution stays. But 32² with
+# lambda_point 0.5 and no dual mask (enc_mask, dec_mask none) reaches 17.16/17.05, 15.43/15.32 dB (+3.41/+3.30,
+# +1.80/+1.69; rotation median 13.7/11.4°): the demo's two targets at seeds 0/1 on val. Adopting it moves the downstream
+# tiny configs to 32² and leaves Table 5's dual-mask row nothing to remove, so it waits for that change. What bounds it:
+# trained on L_rgb alone with the true cameras (tools/bench/camera_oracle.py, every other weight 0) the renders reach
+# 15.70 / 15.12 dB, as with the full objective (15.58 / 15.02): the other terms do not crowd out the appearance; without
+# the dual mask 16.23 / 15.44, and for 1,000 steps instead of 420 16.04 / 15.25 — more steps do not lift it. On the
+# Table 5 grid's full seed-0 checkpoint (tools/bench/render_ceiling.py, 8 val scenes) the render (14.78 dB) sits below
+# the images' 4×4 block means (15.47; 8×8 16.81, 16×16 18.69), and 100 Adam steps on one G_app parameter group at its
+# C_final lift it to 16.18 (rgb), 15.83 (opacity), 15.99 (scales), 15.47 (means), 17.80 (all): no one part of the
+# Gaussian heads is the bottleneck.
 seed_everything: 0
 trainer:
   accelerator: cpu
