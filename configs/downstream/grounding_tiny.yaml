@@ -44,14 +44,14 @@ model:
         model:                     # = configs/pretrain/tiny.yaml's network
           class_path: unisplat.models.UniSplat
           init_args:
-            image_size: [64, 64]
+            image_size: [32, 32]
             encoder:
               class_path: unisplat.models.encoder.MultiViewEncoder
               init_args:
                 embed_dim: 96
                 depth: 4
                 num_heads: 4
-                patch_size: 8
+                patch_size: 4
                 gaussian_grid: [8, 8]
                 num_registers: 2
                 grad_checkpointing: false
@@ -109,7 +109,7 @@ data:
   init_args:
     root: data/synth
     batch_size: 4
-    image_size: [64, 64]
+    image_size: [32, 32]
     n_context: 2
     n_target: 1
     synthetic: {}

@@ -33,7 +33,7 @@ data:
   init_args:
     root: data/synth
     eval_batch_size: 4
-    image_size: [64, 64]
+    image_size: [32, 32]
     n_context: 2
     test_sampler: index
     synthetic: {}                  # as configs/pretrain/tiny.yaml: generate data/synth when missing

@@ -1,12 +1,21 @@
-# UniSplat tiny CPU pretraining (DESIGN §5 "Tiny CPU configuration"):
-# 64² images, 2 context views, patch 8, width 96, 2 + 2 alternating encoder blocks, 2 decoder blocks,
-# N_g = 64 (8×8), K_s = K_a = 4, batch 4, λ_LPIPS = 0. 420 steps, capped at 5.5 minutes: on 2 idle cores a step
-# takes 0.55 s (tools/bench/bench_train_step.py), 0.79 s in the run with data loading, validation, logging and
-# checkpoints, so `make demo` ends after 5–6 minutes (quiet machine: 6 min 04 s in session 5, 4 min 45 s in
-# session 6). The synthetic set is generated under data/synth on first use.
+# UniSplat tiny CPU pretraining (DESIGN §5 "Tiny CPU configuration", but at 32² instead of its 64², see below):
+# 32² images, 2 context views, patch 4, width 96, 2 + 2 alternating encoder blocks, 2 decoder blocks,
+# N_g = 64 (8×8), K_s = K_a = 4, batch 4, λ_LPIPS = 0, λ_point 0.5, no dual mask. 420 steps, capped at 5.5 minutes:
+# on 2 idle cores the run takes 2.9 steps/s with data loading, validation, logging and checkpoints, so `make demo`
+# (fit + verdict) ends after about 3 minutes (2 min 48 s in session 10, data already generated). The synthetic set
+# (64² shards, resized to 32² on loading) is generated under data/synth on first use.
 #   unisplat fit --config configs/pretrain/tiny.yaml
 # Settings that make this budget learn (the paper config keeps the DESIGN defaults). "val" below = 8 validation
-# scenes after 300 steps, each setting added in turn; 10-minute numbers: tools/bench/learning_report.py (29 scenes):
+# scenes after 300 steps, each setting added in turn; 10-minute numbers: tools/bench/learning_report.py (29 scenes).
+# Each paragraph's "this config" is the config of its session (64², patch 8, dual mask on before session 10).
+# - 32² images at patch 4 (the same 8×8 patch and Gaussian grids), lambda_point 0.5 (DESIGN: 1), enc_mask and
+#   dec_mask none (issue 23, session 10; the session-9 paragraph below measures each part). `make demo`, scored by
+#   `unisplat verdict` on the 29 val scenes: context 17.16 / target 15.48 dB against the 32² mean-colour baselines
+#   13.75 / 13.63 (+3.40 / +1.84 dB; the 64² config before it: 14.98 / 14.19 against 13.02 / 12.88, +1.96 / +1.31),
+#   depth AbsRel 25.6% (constant 41.2%), C_final rotation mean / median 25.1 / 14.1° (identity 29.9 / 16.2°).
+#   Every downstream tiny config and configs/eval/synth.yaml moved to 32² / patch 4 with it, and the Table 5 grid
+#   stacks configs/ablations/table5/full.yaml (both masks on) on this file, so its rows still remove one part each
+#   from the full method.
 # - lambda_recalib_depth 0.1 (the first build's use_recalib_geom / lambda_recalib_geom): without a term tying
 #   G_app's rendered depth to the point head, the rendered depth drifts off the scene (median 0.9 → 3.4× the true
 #   depth in 300 steps), the occlusion test of L_recalib then accepts no pixel (valid fraction 0.05 → 0) and
@@ -19,7 +28,7 @@
 #   holds the cameras near the mean pose; with it detached the val rotation error is 25.2°.
 # - lambda_pose 50 (paper 10): val 25.2° → 23.6°; a 10-minute run reaches 23.2° (identity pose: 29.9°).
 # - enc/dec mask ratio 0.25 (paper 0.5/0.5): the decoder then sees 56% of the patches instead of 25%;
-#   val context PSNR 13.7 → 14.6 dB (the masking and its geometry-aware decoder mask stay on).
+#   val context PSNR 13.7 → 14.6 dB (kept for Table 5's full row; this file turns both masks off).
 # - background context_mean, train_background black (issue 23; `unisplat verdict` on the 29 val scenes after 300
 #   steps, seeds 0/1/2, 1 thread): target PSNR 13.2/13.3/13.1 → 14.1/14.2/14.1 dB (baseline 12.9), context unchanged
 #   (15.1/15.0/15.1; baseline 13.0), 6–7 → 7–8 of 10 clear wins. The training renders cover the views (α 1.00) but a
@@ -94,8 +103,8 @@
 # 600 steps 16.39 / 15.36; 48² 15.88 / 14.81 dB (+2.46 / +1.52) — still short of +3 dB on the context views, and every
 # downstream tiny config (built on this network at 64²) would have to follow, so the resolution stays. But 32² with
 # lambda_point 0.5 and no dual mask (enc_mask, dec_mask none) reaches 17.16/17.05, 15.43/15.32 dB (+3.41/+3.30,
-# +1.80/+1.69; rotation median 13.7/11.4°): the demo's two targets at seeds 0/1 on val. Adopting it moves the downstream
-# tiny configs to 32² and leaves Table 5's dual-mask row nothing to remove, so it waits for that change. What bounds it:
+# +1.80/+1.69; rotation median 13.7/11.4°): the demo's two targets at seeds 0/1 on val — adopted in session 10 (the
+# first bullet above). What bounds the 64² config:
 # trained on L_rgb alone with the true cameras (tools/bench/camera_oracle.py, every other weight 0) the renders reach
 # 15.70 / 15.12 dB, as with the full objective (15.58 / 15.02): the other terms do not crowd out the appearance; without
 # the dual mask 16.23 / 15.44, and for 1,000 steps instead of 420 16.04 / 15.25 — more steps do not lift it. On the
@@ -135,14 +144,14 @@ model:
     model:
       class_path: unisplat.models.UniSplat
       init_args:
-        image_size: [64, 64]
+        image_size: [32, 32]
         encoder:
           class_path: unisplat.models.encoder.MultiViewEncoder
           init_args:
             embed_dim: 96
             depth: 4
             num_heads: 4
-            patch_size: 8
+            patch_size: 4
             gaussian_grid: [8, 8]
             num_registers: 2
         decoder:
@@ -175,9 +184,9 @@ model:
         renderer: torch           # RENDERERS name, or class_path unisplat.render.SplatRenderer with settings
         view_flow:                # cross-view flow tokens for both camera heads (off in the paper)
           class_path: unisplat.models.heads.view_flow.ViewFlowTokens
-        enc_mask: random
+        enc_mask: none            # the dual mask is off here (header); Table 5's full row turns it on
         enc_mask_ratio: 0.25
-        dec_mask: geometry
+        dec_mask: none
         dec_mask_ratio: 0.25
         coarse_to_fine: true
         teacher_sem_dim: 64
@@ -189,6 +198,7 @@ model:
       init_args:
         lambda_lpips: 0.0
         lambda_pose: 50.0
+        lambda_point: 0.5
         lambda_recalib_depth: 0.1
         recalib_pose_grad: false
     lr: 1.0e-3
@@ -201,7 +211,7 @@ data:
   init_args:
     root: data/synth
     batch_size: 4
-    image_size: [64, 64]
+    image_size: [32, 32]
     n_context: 2
     n_target: 1
     synthetic: {}

@@ -1,5 +1,5 @@
 # Shrinks configs/pretrain/tiny.yaml for the reliability tests (applied after it with a second --config):
-# 32² images, a 4×4 Gaussian grid, narrow widths, batch 1, a few steps. Everything else (callbacks, logger,
+# 32² images at patch 8, a 4×4 Gaussian grid, narrow widths, batch 1, a few steps. Everything else (callbacks, logger,
 # objective, optimiser) is the tiny config's, so the tests run what a user runs.
 trainer:
   max_steps: 4
@@ -15,6 +15,7 @@ model:
         image_size: [32, 32]
         encoder:
           init_args:
+            patch_size: 8
             gaussian_grid: [4, 4]
             embed_dim: 32
             depth: 2

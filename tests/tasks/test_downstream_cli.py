@@ -63,6 +63,6 @@ def test_fit_from_a_pretraining_checkpoint_test_reload_and_export(tmp_path, caps
 
     main(["export", str(last), "--out", str(tmp_path / "enc")])
     encoder = load_encoder(tmp_path / "enc")
-    images = torch.rand(1, 2, 3, 64, 64)
+    images = torch.rand(1, 2, 3, 32, 32)  # the size it was trained at (other sizes are resized to it first)
     with torch.no_grad():
         torch.testing.assert_close(encoder(images), task.backbone.model.encoder(images).pooled(), atol=1e-6, rtol=0)

@@ -93,7 +93,7 @@ def test_fit_from_pretraining_reload_test_and_the_task_view(name, pretrained, tm
     elif name == "ovss":
         for view in ("source", "target"):
             assert 0 <= results[view]["ovss"]["miou"] <= 1 and 0 <= results[view]["ovss"]["macc"] <= 1
-        assert results["source"]["ovss"]["pixels"] == 2 * 2 * 64 * 64
+        assert results["source"]["ovss"]["pixels"] == 2 * 2 * 32 * 32  # 2 scenes × 2 views at the config's 32²
     else:
         assert results["pose"]["C_final"]["overall"]["count"] == 2
         assert 0 <= results["pose"]["C_final"]["overall"]["auc20"] <= 1

@@ -125,7 +125,7 @@ def test_tiny_config_parses_and_builds_the_design_tiny_model():
     model = cli.model
     assert isinstance(model, PretrainTask)
     net = model.model
-    assert net.image_size == (64, 64) and net.patch_size == 8 and net.gaussian_grid == (8, 8)
+    assert net.image_size == (32, 32) and net.patch_size == 4 and net.gaussian_grid == (8, 8)
     assert 96 <= net.encoder.embed_dim <= 128 and len(net.encoder.blocks.blocks) == 4
     assert len(net.decoder.blocks.blocks) == 2
     assert net.gaussian_sem.children_per_parent == 4 and net.gaussian_app.children_per_parent == 4
