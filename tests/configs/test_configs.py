@@ -12,6 +12,7 @@ from unisplat.cli import make_cli
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 TINY = CONFIGS / "pretrain" / "tiny.yaml"
+FULL = CONFIGS / "ablations" / "table5" / "full.yaml"  # the base of the Table 5 grid
 # Configs for GPU clusters: instantiate their modules on `meta`, with a CPU trainer in place of theirs.
 CPU_TRAINER = ["--trainer.accelerator=cpu", "--trainer.devices=1", "--trainer.strategy=auto",
                "--trainer.precision=32-true", "--trainer.num_nodes=1"]
@@ -42,9 +43,23 @@ def test_every_config_instantiates(path, tmp_path):
     assert cli.model is not None and cli.datamodule is not None and cli.trainer is not None
 
 
+def _grid_base(path: Path) -> list[Path]:
+    """The base configs a grid stacks ``path`` on (README): Table 5's rows remove one part from the full method."""
+    return [TINY, FULL] if path.parent == FULL.parent else [TINY]
+
+
 @pytest.fixture(scope="module")
-def base(tmp_path_factory):
-    return _instantiate([TINY], [f"--trainer.default_root_dir={tmp_path_factory.mktemp('base')}"])
+def bases(tmp_path_factory):
+    """The instantiated grid bases, by their config list."""
+    cache = {}
+
+    def get(configs: list[Path]):
+        key = tuple(configs)
+        if key not in cache:
+            cache[key] = _instantiate(configs, [f"--trainer.default_root_dir={tmp_path_factory.mktemp('base')}"])
+        return cache[key]
+
+    return get
 
 
 def _flat(tree, prefix=""):
@@ -63,15 +78,16 @@ def _leaves(node, prefix=""):
 
 
 @pytest.mark.parametrize("path", _ablations(), ids=lambda p: str(p.relative_to(CONFIGS)))
-def test_every_ablation_overrides_the_tiny_config(path, base, tmp_path):
+def test_every_ablation_overrides_its_grid_base(path, bases, tmp_path):
     assert "class_path" not in path.read_text(), f"{path} changes a class_path (that drops earlier init_args)"
-    cli = _instantiate([TINY, path], [f"--trainer.default_root_dir={tmp_path}"])
+    base = bases(_grid_base(path))
+    cli = _instantiate([*_grid_base(path), path], [f"--trainer.default_root_dir={tmp_path}"])
     changed = {k for k, v in _flat(cli.model.model.config).items() if _flat(base.model.model.config).get(k) != v}
     objective = {k: v for k, v in vars(cli.model.objective).items() if not k.startswith("_")}
     objective_base = {k: v for k, v in vars(base.model.objective).items() if not k.startswith("_")}
     data_changed = cli.datamodule.n_context != base.datamodule.n_context
-    assert changed or objective != objective_base or data_changed or path.stem in ("full", "random50_geo50"), (
-        f"{path} changes nothing in the tiny config"
+    assert changed or objective != objective_base or data_changed or path.stem == "full", (
+        f"{path} changes nothing in its grid base {_grid_base(path)}"
     )
     # what changed in the model's tree is what the override names (and nothing else)
     named = {k.removeprefix("model.init_args.model.") for k in _leaves(yaml.safe_load(path.read_text()))}
