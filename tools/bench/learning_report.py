@@ -249,7 +249,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--checkpoint", help="score this checkpoint instead of training")
     p.add_argument("--metrics-csv", help="the CSVLogger metrics.csv of --checkpoint's run (for the curves)")
     p.add_argument("--data-root", type=Path, help="synthetic data root for scoring (default: the config's)")
-    p.add_argument("--image-size", type=int, nargs=2, default=None, help="scoring resolution (default: the config's)")
+    p.add_argument("--image-size", type=int, nargs=2, default=None,
+                   help="scoring resolution (default: the config's, else the checkpoint's)")
     p.add_argument("--batch", type=int, default=8, help="evaluation batch size")
     p.add_argument("--no-pnp", action="store_true", help="skip the protocol's PnP pose rows (faster)")
     return p.parse_args(argv)
@@ -266,6 +267,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         checkpoint, metrics_csv = args.checkpoint, args.metrics_csv
     root = args.data_root or Path(training["data_root"] if training else "data/synth")
     size = args.image_size or (training["image_size"] if training else None)
+    if not size:  # score the model at its own size, as `unisplat verdict` does
+        from unisplat.models.unisplat import load_unisplat
+
+        size = [int(x) for x in load_unisplat(str(checkpoint)).image_size]
     results = protocol(checkpoint, eval_datamodule(root, args.split, size, args.batch), args.out / "protocol",
                        pnp=not args.no_pnp)  # fmt: skip
     constants = training_constants(root)
