@@ -123,6 +123,12 @@ def test_a_checkpoint_is_scored_end_to_end(report, synth, tmp_path):
     assert (out / "learning_report.md").read_text().startswith("# UniSplat learning report")
     assert json.loads((out / "protocol" / "results.json").read_text())["num_scenes"] == result["model"]["num_scenes"]
 
+    # shards stored at 48² are scored at the checkpoint's 32² (as `unisplat verdict` does), not at their native size
+    big = ensure_synthetic(tmp_path / "synth48", {"train": 3, "val": 3}, views=3, res=48)
+    at48 = report.main(["--checkpoint", str(tmp_path / "ckpt" / "last.ckpt"), "--data-root", str(big),
+                        "--out", str(tmp_path / "report48"), "--batch", "2", "--no-pnp"])  # fmt: skip
+    assert at48["model"]["num_scenes"] == sum(1 for _ in context_samples(big)) > 0
+
     # the one pass's unaligned depth equals a separate protocol run with depth_align="none"
     from unisplat.tasks.eval_protocol import EvalProtocolTask
 
