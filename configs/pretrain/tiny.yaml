@@ -13,6 +13,12 @@
 #   `unisplat verdict` on the 29 val scenes: context 17.16 / target 15.48 dB against the 32² mean-colour baselines
 #   13.75 / 13.63 (+3.40 / +1.84 dB; the 64² config before it: 14.98 / 14.19 against 13.02 / 12.88, +1.96 / +1.31),
 #   depth AbsRel 25.6% (constant 41.2%), C_final rotation mean / median 25.1 / 14.1° (identity 29.9 / 16.2°).
+#   Seeds 0/1/2 at 1 thread: context 17.16/17.05/17.18, target 15.43/15.32/15.60 dB, rotation median 13.7/11.4/12.0°.
+#   tools/bench/learning_report.py --minutes 10 (1,675 steps): context +3.27, target +1.98 dB, AbsRel 0.62× the
+#   constant's (point head 0.59×), rotation mean / median 0.80× / 0.74× identity's (the 64² config: +1.90 / +1.28 dB,
+#   0.66×, 0.79× / 0.86×): 4× the demo's steps move the renders by ±0.15 dB and the rotation error by 1–2°.
+#   The test split, scored once at the end (the session-10 demo checkpoint): context 16.96 / target 15.40 dB against
+#   13.93 / 13.85 (+3.03 / +1.55), AbsRel 24.9% (40.6%), rotation mean 28.2° (identity 30.9°), median 17.4° (15.9°).
 #   Every downstream tiny config and configs/eval/synth.yaml moved to 32² / patch 4 with it, and the Table 5 grid
 #   stacks configs/ablations/table5/full.yaml (both masks on) on this file, so its rows still remove one part each
 #   from the full method.
