@@ -2,8 +2,9 @@
 # 32² images, 2 context views, patch 4, width 96, 2 + 2 alternating encoder blocks, 2 decoder blocks,
 # N_g = 64 (8×8), K_s = K_a = 4, batch 4, λ_LPIPS = 0, λ_point 0.5, no dual mask. 420 steps, capped at 5.5 minutes:
 # on 2 idle cores the run takes 2.9 steps/s with data loading, validation, logging and checkpoints, so `make demo`
-# (fit + verdict) ends after about 3 minutes (2 min 48 s in session 10, data already generated). The synthetic set
-# (64² shards, resized to 32² on loading) is generated under data/synth on first use.
+# (fit + verdict) ends after about 3 minutes (session 10: 2 min 48 s with .venv and the data in place, 4 min 22 s
+# from a fresh clone, set-up included). The synthetic set (64² shards, resized to 32² on loading) is generated under
+# data/synth on first use.
 #   unisplat fit --config configs/pretrain/tiny.yaml
 # Settings that make this budget learn (the paper config keeps the DESIGN defaults). "val" below = 8 validation
 # scenes after 300 steps, each setting added in turn; 10-minute numbers: tools/bench/learning_report.py (29 scenes).
