@@ -119,6 +119,11 @@
 # the images' 4×4 block means (15.47; 8×8 16.81, 16×16 18.69), and 100 Adam steps on one G_app parameter group at its
 # C_final lift it to 16.18 (rgb), 15.83 (opacity), 15.99 (scales), 15.47 (means), 17.80 (all): no one part of the
 # Gaussian heads is the bottleneck.
+# Also rejected (issue 23, session 10, on this 32² config; 420 steps, `unisplat verdict` on the 29 val scenes, 1 thread;
+# this config at seeds 0/1: context 17.16/17.05, target 15.43/15.32 dB, C_final rotation median 13.7/11.4°): width 144
+# 17.19 / 15.41 dB, 14.0°; K_a 8 17.26 / 15.40 dB, 12.5°; lambda_pose 150 17.23/17.04, 15.40/15.38 dB, 10.9/13.5°;
+# batch 8 17.26/17.20, 15.59/15.56 dB, 13.8/13.9° — +0.1–0.2 dB on the target views, about the seed spread (seed 2 of
+# this config: 17.18 / 15.60 dB), for 1.8× the step time (1.13 against 2.08 steps/s, run side by side).
 seed_everything: 0
 trainer:
   accelerator: cpu
