@@ -63,14 +63,13 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
 
     from unisplat.data.shards import read_index  # late: `unisplat verdict --help` stays quick
-    from unisplat.models.unisplat import load_unisplat
     from unisplat.tasks.baselines import (
-        baselines, comparison_rows, eval_datamodule, model_scores, protocol, training_constants,
+        baselines, checkpoint_image_size, comparison_rows, eval_datamodule, model_scores, protocol, training_constants,
     )  # fmt: skip
 
     start = time.perf_counter()
     if args.image_size is None:  # score the model at its own size (a 32² checkpoint of 64² shards: resize to 32²)
-        args.image_size = [int(x) for x in load_unisplat(str(ckpt)).image_size]
+        args.image_size = checkpoint_image_size(ckpt)
     dm = lambda: eval_datamodule(root, args.split, args.image_size, args.batch, scenes=args.scenes, out=out)  # noqa: E731
     results = protocol(str(ckpt), dm(), out / "protocol", pnp=args.pnp)
     base = baselines(dm(), training_constants(root), len(read_index(root / args.split)["classes"]))

@@ -49,7 +49,8 @@ import torch
 from unisplat.data.shards import read_index
 from unisplat.files import write_text_atomic
 from unisplat.tasks.baselines import (  # noqa: F401  (CLEAR_MARGIN and the scoring, shared with `unisplat verdict`)
-    CLEAR_MARGIN, baselines, comparison_rows, eval_datamodule, model_scores, protocol, training_constants,
+    CLEAR_MARGIN, baselines, checkpoint_image_size, comparison_rows, eval_datamodule, model_scores, protocol,
+    training_constants,
 )
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -268,9 +269,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     root = args.data_root or Path(training["data_root"] if training else "data/synth")
     size = args.image_size or (training["image_size"] if training else None)
     if not size:  # score the model at its own size, as `unisplat verdict` does
-        from unisplat.models.unisplat import load_unisplat
-
-        size = [int(x) for x in load_unisplat(str(checkpoint)).image_size]
+        size = checkpoint_image_size(checkpoint)
     results = protocol(checkpoint, eval_datamodule(root, args.split, size, args.batch), args.out / "protocol",
                        pnp=not args.no_pnp)  # fmt: skip
     constants = training_constants(root)

@@ -36,6 +36,13 @@ from unisplat.tasks.eval_protocol import EvalProtocolTask
 CLEAR_MARGIN = {"psnr": ("add", 1.0), "rel": ("mul", 0.8), "rot": ("mul", 0.8), "acc": ("add", 0.05)}
 
 
+def checkpoint_image_size(checkpoint: str | Path) -> list[int]:
+    """The (h, w) the checkpoint's UniSplat was built for: the only size it scores at (shards are resized to it)."""
+    from unisplat.models.unisplat import load_unisplat
+
+    return [int(x) for x in load_unisplat(str(checkpoint)).image_size]
+
+
 def eval_datamodule(
     root: Path, split: str, image_size: list[int] | None, batch: int, scenes: int | None = None,
     out: Path | None = None,
