@@ -43,3 +43,18 @@ def test_data_synth_then_inspect(tmp_path, capsys):
     main(["data", "inspect", str(tmp_path / "train"), "--rerun", str(tmp_path / "train.rrd")])
     out = capsys.readouterr().out
     assert "3 valid" in out and (tmp_path / "train.rrd").is_file()
+
+
+def test_data_synth_defaults_are_the_built_in_set(tmp_path):
+    """Without --scenes / --eval-scenes the CLI writes the sizes every config's ``synthetic: {}`` asks for, so the
+    set it makes is the one ``unisplat fit`` finds in place (a size mismatch would make ensure_synthetic raise)."""
+    import json
+
+    from unisplat.data.synthetic import DEFAULT_SCENES_PER_SPLIT, ensure_synthetic
+
+    main(["data", "synth", "--out", str(tmp_path), "--res", "16", "--views", "3", "--splits", "val"])
+    index = json.loads((tmp_path / "val" / "index.json").read_text())
+    assert index["samples"] == DEFAULT_SCENES_PER_SPLIT["val"] == 32
+    ensure_synthetic(tmp_path, {"val": DEFAULT_SCENES_PER_SPLIT["val"]}, views=3, res=16)  # found in place
+    with pytest.raises(SystemExit):
+        main(["data", "synth", "--out", str(tmp_path), "--splits", "valid"])

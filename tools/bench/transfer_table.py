@@ -44,6 +44,7 @@ import torch
 from unisplat import dotted
 from unisplat.cli import main as cli_main
 from unisplat.data.shards import read_index
+from unisplat.data.synthetic import DEFAULT_SCENES_PER_SPLIT
 from unisplat.files import write_text_atomic
 
 from unisplat.tasks.baselines import baselines, eval_datamodule, training_constants
@@ -238,7 +239,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    scenes = json.loads(args.scenes) if args.scenes else {"train": 256, "val": 32, "test": 32}
+    scenes = json.loads(args.scenes) if args.scenes else dict(DEFAULT_SCENES_PER_SPLIT)
     synthetic = synthetic_arg(scenes, args.views)
     start, load_before = time.perf_counter(), load()
     checkpoint = args.pretrained or pretrain(args, synthetic)

@@ -21,12 +21,13 @@ def synth_main(argv: Sequence[str]) -> None:
     """Generate the synthetic splits under ``--out`` (one shard-set folder per split)."""
     parser = argparse.ArgumentParser(prog="unisplat data synth", description="Generate the synthetic dataset.")
     parser.add_argument("--out", default="data/synth", help="root folder; splits go to OUT/<split> (default data/synth)")
-    parser.add_argument("--scenes", type=int, default=256, help="training clips (default 256)")
-    parser.add_argument("--eval-scenes", type=int, default=None, help="clips in val and in test (default scenes/8, >= 8)")
+    parser.add_argument("--scenes", type=int, default=None, help="training clips (default: the built-in set's 1024)")
+    parser.add_argument("--eval-scenes", type=int, default=None, help="clips in val and in test (default 32)")
     parser.add_argument("--views", type=int, default=4, help="views per clip (default 4)")
     parser.add_argument("--res", type=int, default=64, help="image size in pixels, square (default 64)")
     parser.add_argument("--seed", type=int, default=0, help="base seed; splits use disjoint seed streams (default 0)")
-    parser.add_argument("--splits", nargs="+", default=["train", "val", "test"], help="splits to generate")
+    parser.add_argument("--splits", nargs="+", default=["train", "val", "test"], choices=["train", "val", "test"],
+                        help="splits to generate")
     parser.add_argument("--text-encoder", default="builtin", help="text encoder for semantic teacher features")
     parser.add_argument("--force", action="store_true", help="regenerate splits that already exist")
     args = parser.parse_args(argv)
@@ -34,11 +35,11 @@ def synth_main(argv: Sequence[str]) -> None:
     from pathlib import Path
     import shutil
 
-    from unisplat.data.synthetic import ensure_synthetic
+    from unisplat.data.synthetic import DEFAULT_SCENES_PER_SPLIT, ensure_synthetic
 
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    eval_scenes = args.eval_scenes or max(8, args.scenes // 8)
-    scenes = {s: (args.scenes if s == "train" else eval_scenes) for s in args.splits}
+    sizes = {"train": args.scenes, "val": args.eval_scenes, "test": args.eval_scenes}
+    scenes = {s: sizes[s] if sizes[s] is not None else DEFAULT_SCENES_PER_SPLIT[s] for s in args.splits}
     root = Path(args.out)
     if args.force:
         for split in scenes:

@@ -24,6 +24,10 @@ log = logging.getLogger(__name__)
 
 SPLIT_IDS = {"train": 0, "val": 1, "test": 2}
 EVALUATION_SPLITS = ("val", "test")
+# The built-in set (every config's ``synthetic: {}``): 1,024 training clips since session 11 of issue 23 (256
+# before; the 10-minute learning report's pose and renders gain from the extra clips, configs/pretrain/tiny.yaml's
+# header has the numbers). val and test keep their 32 clips, so the evaluation splits keep their definition.
+DEFAULT_SCENES_PER_SPLIT = {"train": 1024, "val": 32, "test": 32}
 
 
 def evaluation_entry(sample: dict, n_context: int = 2) -> dict | None:
@@ -107,14 +111,14 @@ def ensure_synthetic(
     seed: int = 0,
     text_encoder: str = "builtin",
 ) -> Path:
-    """Generate every split of ``scenes_per_split`` under ``root/<split>`` unless it is there already
-    (``index.json``, and ``evaluation_index.json`` for val/test).
+    """Generate every split of ``scenes_per_split`` (default :data:`DEFAULT_SCENES_PER_SPLIT`) under
+    ``root/<split>`` unless it is there already (``index.json``, and ``evaluation_index.json`` for val/test).
 
     An existing split must match ``scenes``, ``views``, ``res``, ``seed`` and ``text_encoder``; a mismatch
     raises rather than silently using a different set.
     Returns ``root``.
     """
-    scenes_per_split = scenes_per_split or {"train": 256, "val": 32, "test": 32}
+    scenes_per_split = scenes_per_split or DEFAULT_SCENES_PER_SPLIT
     root = Path(root)
     for split, scenes in scenes_per_split.items():
         folder = root / split
