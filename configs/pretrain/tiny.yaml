@@ -2,25 +2,13 @@
 # 32² images, 2 context views, patch 4, width 96, 2 + 2 alternating encoder blocks, 2 decoder blocks,
 # N_g = 64 (8×8), K_s = K_a = 4, batch 4, λ_LPIPS = 0, λ_point 0.5, no dual mask. 420 steps, capped at 5.5 minutes:
 # on 2 idle cores the run takes 2.3–2.9 steps/s with data loading, validation, logging and checkpoints, so `make demo`
-# (fit + verdict) ends after about 3–3.5 minutes (session 11: 3 min 24 s with .venv and the data in place, 5 min 34 s
-# from a fresh clone, set-up and the data included; session 10, on a faster day of the same machine: 2 min 48 s and
-# 4 min 22 s). The built-in synthetic set (1,024 training clips, 32 val, 32 test; 64² shards, resized to 32² on
-# loading) is generated under data/synth on first use (~45 s).
+# (fit + verdict) ends after about 3 minutes (session 10: 2 min 48 s with .venv and the data in place, 4 min 22 s
+# from a fresh clone, set-up included). The built-in synthetic set (256 training clips, 32 val, 32 test; 64² shards,
+# resized to 32² on loading) is generated under data/synth on first use.
 #   unisplat fit --config configs/pretrain/tiny.yaml
 # Settings that make this budget learn (the paper config keeps the DESIGN defaults). "val" below = 8 validation
 # scenes after 300 steps, each setting added in turn; 10-minute numbers: tools/bench/learning_report.py (29 scenes).
 # Each paragraph's "this config" is the config of its session (64², patch 8, dual mask on before session 10).
-# - 1,024 training clips in the built-in synthetic set instead of 256 (issue 23, session 11; unisplat.data.synthetic
-#   DEFAULT_SCENES_PER_SPLIT; val and test keep their 32 clips). The 10-minute report memorised the 256 clips: at its
-#   end L_pose was 0.0054 on the training pairs against 0.035 on val (0.0198 on the training pairs with 1,024 clips).
-#   tools/bench/learning_report.py --minutes 10, 1,024 vs 256 clips: seed 0 (2 threads, 1,472 / 1,675 steps) context
-#   17.21 vs 17.02, target 15.77 vs 15.61 dB, AbsRel 25.6 vs 25.6 %, rotation mean / median 22.6 / 11.1° vs 23.9 /
-#   12.0°, mIoU 0.23 vs 0.20; seed 1 (1 thread each, run side by side, 1,094 / 1,065 steps) 17.05 vs 16.96, 15.78 vs
-#   15.64 dB, 25.9 vs 25.7 %, 23.9 / 12.7° vs 24.4 / 11.5°, mIoU 0.21 vs 0.19: the renders and semantics gain a
-#   little in both, the pose is mixed. At the demo's 420 steps it is neutral (seeds 0/1, 1 thread: 17.17/17.25,
-#   15.44/15.42 dB, rotation median 14.2/14.5°, against 17.16/17.05, 15.43/15.32 dB, 13.7/11.4° with 256 clips).
-#   `make demo` from a fresh clone (session 11): context 17.16 / target 15.41 dB (+3.41 / +1.78 over the mean
-#   colour), AbsRel 25.6 %, rotation 25.1 / 15.0°.
 # - 32² images at patch 4 (the same 8×8 patch and Gaussian grids), lambda_point 0.5 (DESIGN: 1), enc_mask and
 #   dec_mask none (issue 23, session 10; the session-9 paragraph below measures each part). `make demo`, scored by
 #   `unisplat verdict` on the 29 val scenes: context 17.16 / target 15.48 dB against the 32² mean-colour baselines
@@ -136,8 +124,16 @@
 # 17.19 / 15.41 dB, 14.0°; K_a 8 17.26 / 15.40 dB, 12.5°; lambda_pose 150 17.23/17.04, 15.40/15.38 dB, 10.9/13.5°;
 # batch 8 17.26/17.20, 15.59/15.56 dB, 13.8/13.9° — +0.1–0.2 dB on the target views, about the seed spread (seed 2 of
 # this config: 17.18 / 15.60 dB), for 1.8× the step time (1.13 against 2.08 steps/s, run side by side).
-# Also rejected (issue 23, session 11, on this config with the 256 training clips; 420 steps, `unisplat verdict` on
-# the 29 val scenes, 1 thread; seed 0: context 17.16 / target 15.43 dB, C_final rotation mean / median 25.1 / 13.7°):
+# Also rejected (issue 23, session 11, on this config; 420 steps, `unisplat verdict` on the 29 val scenes, 1 thread;
+# this config at seeds 0/1/2: context 17.16/17.05/17.18, target 15.43/15.32/15.60 dB, C_final rotation median
+# 13.7/11.4/12.0°, pose AUC@20 0.110/0.105/0.101): 1,024 training clips instead of 256 (val and test the same) —
+# seeds 0/1 17.17/17.25, 15.44/15.42 dB, median 14.2/14.5°, AUC@20 0.050/0.045: the demo's pose gets worse. The
+# Table 5 grid on them (test split, 3 seeds) loses 0.1–0.2 dB and about 0.05 AUC@20 in every row (full: target
+# 15.30 against 15.44 dB, AUC@20 0.028 against 0.087). Only the 10-minute report gains (the 256 clips are memorised
+# there: L_pose 0.0054 on the training pairs against 0.035 on val at the end, 0.0198 with 1,024 clips): seed 0
+# (2 threads) 17.21 / 15.77 dB, rotation 22.6 / 11.1° against 17.02 / 15.61, 23.9 / 12.0°; seed 1 (1 thread, run
+# side by side) 17.05 / 15.78 dB, 23.9 / 12.7° against 16.96 / 15.64, 24.4 / 11.5° — renders +0.1–0.2 dB, pose mixed.
+# Also (seed 0: context 17.16 / target 15.43 dB, C_final rotation mean / median 25.1 / 13.7°):
 # EMA weights (Lightning's EMAWeightAveraging, decay 0.99 / 0.98) 17.20 / 15.43 dB, 25.3 / 15.3° and 17.22 / 15.43
 # dB, 25.2 / 13.9°; camera heads with 4 iterations and 2 trunk blocks 17.24 / 15.42 dB, 24.2 / 13.4°; training
 # context pairs spread as the evaluation's (context_gap [3, 3]: the clip's two ends, as val holds them) 17.07 /
@@ -145,8 +141,8 @@
 # it: trained and scored with the true cameras (tools/bench/camera_oracle.py, seed 0) this config reaches 18.10 /
 # 17.08 dB (+4.35 / +3.45 over the mean colour, past the 10-minute targets) against 17.05 / 15.35 dB with its own
 # cameras, so the predicted pose costs 1.0 / 1.7 dB; and the pose's mean error comes from the widest turns: on the
-# 10-minute checkpoint the 7 of 29 val pairs that turn by 61–87° (the views then share little; FoV 55–75°) hold 61 %
-# of the summed rotation error, their predicted turn being 1–20°; the other 22 pairs average 11.7°.
+# 10-minute checkpoint the 7 of 29 val pairs that turn by 61–87° (the views then share little; FoV 55–75°) hold 64 %
+# of the summed rotation error, their predicted turn (about the vertical) being 0–25°; the other 22 average 11.3°.
 seed_everything: 0
 trainer:
   accelerator: cpu

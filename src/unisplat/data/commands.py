@@ -21,7 +21,7 @@ def synth_main(argv: Sequence[str]) -> None:
     """Generate the synthetic splits under ``--out`` (one shard-set folder per split)."""
     parser = argparse.ArgumentParser(prog="unisplat data synth", description="Generate the synthetic dataset.")
     parser.add_argument("--out", default="data/synth", help="root folder; splits go to OUT/<split> (default data/synth)")
-    parser.add_argument("--scenes", type=int, default=None, help="training clips (default: the built-in set's 1024)")
+    parser.add_argument("--scenes", type=int, default=None, help="training clips (default: the built-in set's 256)")
     parser.add_argument("--eval-scenes", type=int, default=None, help="clips in val and in test (default 32)")
     parser.add_argument("--views", type=int, default=4, help="views per clip (default 4)")
     parser.add_argument("--res", type=int, default=64, help="image size in pixels, square (default 64)")

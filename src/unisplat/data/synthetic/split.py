@@ -24,10 +24,9 @@ log = logging.getLogger(__name__)
 
 SPLIT_IDS = {"train": 0, "val": 1, "test": 2}
 EVALUATION_SPLITS = ("val", "test")
-# The built-in set (every config's ``synthetic: {}``): 1,024 training clips since session 11 of issue 23 (256
-# before; the 10-minute learning report's pose and renders gain from the extra clips, configs/pretrain/tiny.yaml's
-# header has the numbers). val and test keep their 32 clips, so the evaluation splits keep their definition.
-DEFAULT_SCENES_PER_SPLIT = {"train": 1024, "val": 32, "test": 32}
+# The built-in set (every config's ``synthetic: {}``). 1,024 training clips were measured in issue 23 (session 11)
+# and rejected: the demo's pose got worse (configs/pretrain/tiny.yaml's header has the numbers).
+DEFAULT_SCENES_PER_SPLIT = {"train": 256, "val": 32, "test": 32}
 
 
 def evaluation_entry(sample: dict, n_context: int = 2) -> dict | None:
