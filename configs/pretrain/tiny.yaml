@@ -3,8 +3,8 @@
 # N_g = 64 (8×8), K_s = K_a = 4, batch 4, λ_LPIPS = 0, λ_point 0.5, no dual mask. 420 steps, capped at 5.5 minutes:
 # on 2 idle cores the run takes 2.3–2.9 steps/s with data loading, validation, logging and checkpoints, so `make demo`
 # (fit + verdict) ends after about 3 minutes (session 10: 2 min 48 s with .venv and the data in place, 4 min 22 s
-# from a fresh clone, set-up included; session 11: 4 min 43 s, the same scores). The built-in synthetic set (256 training clips, 32 val, 32 test; 64² shards,
-# resized to 32² on loading) is generated under data/synth on first use.
+# from a fresh clone, set-up included; session 11: 4 min 43 s, the same scores). The built-in synthetic set (256
+# training clips, 32 val, 32 test; 64² shards, resized to 32² on loading) is generated under data/synth on first use.
 #   unisplat fit --config configs/pretrain/tiny.yaml
 # Settings that make this budget learn (the paper config keeps the DESIGN defaults). "val" below = 8 validation
 # scenes after 300 steps, each setting added in turn; 10-minute numbers: tools/bench/learning_report.py (29 scenes).
