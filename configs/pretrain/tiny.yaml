@@ -128,11 +128,12 @@
 # this config at seeds 0/1/2: context 17.16/17.05/17.18, target 15.43/15.32/15.60 dB, C_final rotation median
 # 13.7/11.4/12.0°, pose AUC@20 0.110/0.105/0.101): 1,024 training clips instead of 256 (val and test the same) —
 # seeds 0/1 17.17/17.25, 15.44/15.42 dB, median 14.2/14.5°, AUC@20 0.050/0.045: the demo's pose gets worse. The
-# Table 5 grid on them (test split, 3 seeds) loses 0.1–0.2 dB and about 0.05 AUC@20 in every row (full: target
-# 15.30 against 15.44 dB, AUC@20 0.028 against 0.087). Only the 10-minute report gains (the 256 clips are memorised
-# there: L_pose 0.0054 on the training pairs against 0.035 on val at the end, 0.0198 with 1,024 clips): seed 0
-# (2 threads) 17.21 / 15.77 dB, rotation 22.6 / 11.1° against 17.02 / 15.61, 23.9 / 12.0°; seed 1 (1 thread, run
-# side by side) 17.05 / 15.78 dB, 23.9 / 12.7° against 16.96 / 15.64, 24.4 / 11.5° — renders +0.1–0.2 dB, pose mixed.
+# Table 5 grid on them (test split, 3 seeds) loses 0.045–0.06 AUC@20 in every row with a pose and up to 0.22 dB of
+# target PSNR (full: 15.30 against 15.44 dB, AUC@20 0.028 against 0.087). Only the 10-minute report gains (the 256
+# clips are memorised there: L_pose 0.0054 on the training pairs against 0.035 on val at the end, 0.0198 with 1,024
+# clips): seed 0 (2 threads) 17.21 / 15.77 dB, rotation 22.6 / 11.1° against 17.02 / 15.61, 23.9 / 12.0°; seed 1
+# (1 thread, run side by side) 17.05 / 15.78 dB, 23.9 / 12.7° against 16.96 / 15.64, 24.4 / 11.5° — renders
+# +0.1–0.2 dB, pose mixed.
 # Also (seed 0: context 17.16 / target 15.43 dB, C_final rotation mean / median 25.1 / 13.7°):
 # EMA weights (Lightning's EMAWeightAveraging, decay 0.99 / 0.98) 17.20 / 15.43 dB, 25.3 / 15.3° and 17.22 / 15.43
 # dB, 25.2 / 13.9°; camera heads with 4 iterations and 2 trunk blocks 17.24 / 15.42 dB, 24.2 / 13.4°; training
