@@ -8,7 +8,9 @@ from unisplat.data.synthetic.generate import GENERATOR_VERSION, generate_scene
 from unisplat.data.synthetic.overlap import context_overlap, context_views
 from unisplat.overlap import overlap_tag
 from unisplat.data.synthetic.scene import CLASSES
-from unisplat.data.synthetic.split import DEFAULT_SCENES_PER_SPLIT, SPLIT_IDS, ensure_synthetic, evaluation_entry, write_synthetic_split
+from unisplat.data.synthetic.split import (
+    DEFAULT_SCENES_PER_SPLIT, SPLIT_IDS, ensure_synthetic, evaluation_entry, write_synthetic_split,
+)
 
 __all__ = [
     "CLASSES",
