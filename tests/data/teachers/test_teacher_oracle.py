@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
-
 import numpy as np
 import pytest
 import torch
@@ -13,23 +11,47 @@ from unisplat.data.synthetic.generate import generate_scene
 from unisplat.data.teachers import TEACHERS, OracleTeacher, Provenance
 from unisplat.data.teachers.base import merge_teacher_fields, parse_provenance
 
-# sha256 over pose_enc, points, conf, sem bytes as the generator wrote them before it called the oracle
-# teacher (commit 2878d39), with its provenance strings.
+# Fingerprints of pose_enc, points, conf and sem (sum, sum of |x|, sum of ±x with fixed random signs, over the
+# flattened field in float64) as the generator wrote them before it called the oracle teacher: commit 2878d39's
+# generator gives these numbers, as the current one does. Bit-exact hashes of the fields differ between CPUs (numpy's
+# and torch's SIMD paths round the last bits differently, and a float16 field then flips a unit here and there; the
+# 16×24 scene's hash did on an AVX-512 AMD EPYC, session 12), so each fingerprint must match to 1e-3 of the field's
+# sum of |x|: a pixel or two on an object's edge may change, a systematic change (offset, scale, reordering) cannot.
 GOLDEN = [
-    (((3,), 3, (16, 24)), "1ced472d51bc043948aa2b1c74f75d48f1e8ac2a630ffb9f34f3c680d8e0a095"),
-    (((0, 1, 7), 2, 32), "d247b5198134696c89a120d593d9dcdcd15757df1203300814dc72727cdbb673"),
-]
+    (((3,), 3, (16, 24)), {
+        "pose_enc": (7.40974579, 13.4176083, 4.36724688), "points": (2611.46243, 4910.64752, 3.21360302),
+        "conf": (1152.0, 1152.0, 44.0), "sem": (-158.259429, 1770.91265, -22.1886729)}),
+    (((0, 1, 7), 2, 32), {
+        "pose_enc": (5.62848128, 6.57555598, 3.77121898), "points": (4958.41426, 7673.17449, 50.1283741),
+        "conf": (2048.0, 2048.0, -24.0), "sem": (-186.753962, 3267.65302, -18.1464291)}),
+]  # fmt: skip
 
 
-@pytest.mark.parametrize("args, digest", GOLDEN)
-def test_the_generator_through_the_oracle_writes_the_same_teacher_fields_as_before(args, digest):
+def fingerprint(field: np.ndarray) -> np.ndarray:
+    x = np.asarray(field, np.float64).ravel()
+    signs = np.where(np.random.default_rng(0).random(x.size) < 0.5, -1.0, 1.0)  # any reordering shows here
+    return np.array([x.sum(), np.abs(x).sum(), (x * signs).sum()])
+
+
+@pytest.mark.parametrize("args, golden", GOLDEN)
+def test_the_generator_through_the_oracle_writes_the_same_teacher_fields_as_before(args, golden):
     teacher = generate_scene(args[0], views=args[1], res=args[2])["teacher"]
-    h = hashlib.sha256()
-    for name in ("pose_enc", "points", "conf", "sem"):
-        h.update(np.ascontiguousarray(teacher[name]).tobytes())
-    assert h.hexdigest() == digest
+    for name, expected in golden.items():
+        expected = np.array(expected)
+        np.testing.assert_allclose(fingerprint(teacher[name]), expected, rtol=0, atol=1e-3 * expected[1], err_msg=name)
     assert teacher["names"] == "oracle+builtin"
     assert teacher["versions"] == "unisplat-synthetic-1+builtin-sha256-boxmuller-v1-d64"
+
+
+def test_the_fingerprint_tells_a_one_percent_change_and_an_offset_apart_from_a_flipped_pixel():
+    teacher = generate_scene((3,), views=3, res=(16, 24))["teacher"]
+    points = teacher["points"].astype(np.float64)
+    tol = 1e-3 * fingerprint(points)[1]
+    flipped = points.copy()
+    flipped[0, 5, 7] += 1.0  # one pixel now hits the wall behind an object edge, 1 m further
+    assert np.abs(fingerprint(flipped) - fingerprint(points)).max() <= tol
+    for changed in (points * 1.01, points + np.array([0.02, 0.0, 0.0]), points[:, :, ::-1]):
+        assert np.abs(fingerprint(changed) - fingerprint(points)).max() > tol
 
 
 def test_the_oracle_from_a_decoded_sample_equals_the_generators_fields():
