@@ -11,13 +11,15 @@ import pytest
 from conftest import plane_sample, write_set
 from test_schema import _assert_same, _nan_camera, _singular_pose
 
-from unisplat.data.schema import SCHEMA_VERSION, SampleError, encode
+from unisplat.data.schema import CLASSES, SCHEMA_VERSION, SampleError, encode
 from unisplat.data.shards import (
     ShardWriter,
     SkipCounter,
     class_counts,
+    index_class_counts,
     index_urls,
     iter_samples,
+    iter_shard,
     read_evaluation_index,
     read_index,
     update_index,
@@ -256,6 +258,29 @@ def test_readers_check_occupancy_labels_against_index_jsons_occupancy_classes(tm
     with pytest.raises(SampleError) as info:
         list(iter_samples(index_urls(tmp_path), **counts))
     assert str(info.value) == _occ_message(str(tmp_path / "val-000001.tar"), "above", 81)
+
+
+def test_readers_check_labels_against_the_sets_own_class_list_by_default(tmp_path):
+    """Without class counts, iter_samples / iter_shard check labels against index.json's class list, not CLASSES'."""
+    wide = plane_sample("wide")
+    wide["label"] = np.full_like(wide["label"], 200)  # a class of a 284-class set, beyond CLASSES' 8
+    with ShardWriter(tmp_path / "wide", "val", 2, classes=BOX_CLASSES) as writer:
+        writer.write(wide)
+    urls = index_urls(tmp_path / "wide")
+    assert index_class_counts(urls) == {"num_classes": 284, "occupancy_classes": None}
+    assert [s["__key__"] for s in iter_samples(urls)] == ["wide"]
+    assert [s["__key__"] for s in iter_shard(urls[0])] == ["wide"]
+    with pytest.raises(SampleError, match=r"class ids in \[0, 8\] \(0 = ignore\), found 200"):
+        list(iter_samples(urls, num_classes=len(CLASSES)))  # counts given explicitly are the ones checked
+    narrow = write_set(tmp_path / "narrow", "train", [plane_sample("a")])
+    assert int(next(iter_samples(narrow))["label"].max()) > 3
+    update_index(tmp_path / "narrow", {"classes": ["wall", "floor", "ceiling"]})
+    with pytest.raises(SampleError, match=r"class ids in \[0, 3\]"):  # before: read against CLASSES, passed
+        list(iter_samples(narrow))
+    with pytest.raises(ValueError) as info:
+        list(iter_samples(urls + narrow))
+    assert str(info.value).startswith(f"{tmp_path / 'narrow' / 'index.json'}: class counts {{'num_classes': 3, ")
+    assert index_class_counts([f"pipe:cat {urls[0]}"]) == class_counts(None)  # no index.json: CLASSES'
 
 
 def test_read_index_refuses_occupancy_classes_that_are_not_a_list_of_names(tmp_path):

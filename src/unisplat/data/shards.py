@@ -22,7 +22,8 @@ Writer API (what converters and teachers use; small and stable):
   through ``transform(sample) -> sample`` (same key, same order; e.g. teacher fields added); then
   ``update_index(shard_dir, {...})`` records what changed (``sem_dim``, teachers, ``schema_version``).
 - ``read_index``, ``write_index``, ``read_evaluation_index``, ``index_urls``, ``shard_name``; ``class_counts(index)``
-  gives the class counts samples are validated against (``iter_shard(url, **class_counts(index))``).
+  gives the class counts samples are validated against (the readers take them from the ``index.json`` beside
+  the shards by default, :func:`index_class_counts`; ``iter_shard(url, **class_counts(index))`` names them).
 
 Reading (:func:`iter_samples`, and the DataModule) is a ``webdataset.DataPipeline`` of webdataset's
 stages: a shard list, :func:`read_shards` (``webdataset.tarfile_to_samples`` with a handler, one shard
@@ -266,6 +267,42 @@ def class_counts(index: dict[str, Any] | None) -> dict[str, int | None]:
         return {"num_classes": len(CLASSES), "occupancy_classes": None}
     occupancy = index.get("occupancy_classes")
     return {"num_classes": len(index["classes"]), "occupancy_classes": None if occupancy is None else len(occupancy)}
+
+
+def index_class_counts(urls: Iterable[str]) -> dict[str, int | None]:
+    """The class counts (:func:`class_counts`) of the shard set ``urls`` belong to, read from the ``index.json``
+    beside each local shard; :data:`CLASSES`' where no shard has one (``pipe:`` and remote URLs, loose tars).
+
+    Raises:
+        ValueError: an ``index.json`` there is unreadable (see :func:`read_index`), or the shards come from
+            sets whose class lists differ in length (their samples cannot be checked against one count).
+    """
+    found: dict[Path, dict[str, int | None]] = {}
+    for url in urls:
+        if "://" in url or url.startswith("pipe:"):
+            continue
+        folder = Path(url).parent
+        if folder not in found and (folder / INDEX_FILE).is_file():
+            found[folder] = class_counts(read_index(folder))
+    counts = list(found.values())
+    for folder, other in found.items():
+        if other != counts[0]:
+            first = next(iter(found))
+            raise ValueError(
+                f"{folder / INDEX_FILE}: class counts {other} differ from {first / INDEX_FILE}'s {counts[0]}; "
+                "read the two sets separately, or pass num_classes (and occupancy_classes) explicitly"
+            )
+    return counts[0] if counts else class_counts(None)
+
+
+def _class_counts_or_index(
+    urls: list[str], num_classes: int | None, occupancy_classes: int | None
+) -> tuple[int, int | None]:
+    """The counts given, or (``num_classes`` None) :func:`index_class_counts`'s; an ``occupancy_classes`` given wins."""
+    if num_classes is not None:
+        return num_classes, occupancy_classes
+    counts = index_class_counts(urls)
+    return counts["num_classes"], counts["occupancy_classes"] if occupancy_classes is None else occupancy_classes
 
 
 def update_index(shard_dir: str | os.PathLike, entries: dict[str, Any]) -> dict[str, Any]:
@@ -564,12 +601,13 @@ def sample_pipeline(
     urls: list[str],
     skip_bad: bool = False,
     counter: SkipCounter | None = None,
-    num_classes: int = len(CLASSES),
+    num_classes: int | None = None,
     keys: set[str] | None = None,
     expected: dict[str, int] | None = None,
     occupancy_classes: int | None = None,
 ) -> wds.DataPipeline:
     """A ``wds.DataPipeline`` of the decoded, validated samples of ``urls`` in order (see :func:`iter_samples`)."""
+    num_classes, occupancy_classes = _class_counts_or_index(urls, num_classes, occupancy_classes)
     bad = BadSamples(skip_bad, counter)
     return wds.DataPipeline(
         wds.SimpleShardList(urls),
@@ -583,7 +621,7 @@ def iter_shard(
     url: str,
     skip_bad: bool = False,
     counter: SkipCounter | None = None,
-    num_classes: int = len(CLASSES),
+    num_classes: int | None = None,
     keys: set[str] | None = None,
     expected: int | None = None,
     occupancy_classes: int | None = None,
@@ -591,7 +629,7 @@ def iter_shard(
     """The decoded, validated sample dicts of one shard (the form ``ShardWriter.write`` takes).
 
     ``expected`` is its sample count (default: from the ``index.json`` beside it, if any). See
-    :func:`iter_samples` for the other arguments.
+    :func:`iter_samples` for the other arguments (the class counts too).
     """
     counts = shard_counts([url]) if expected is None else {url: expected}
     return iter(sample_pipeline([url], skip_bad, counter, num_classes, keys, counts, occupancy_classes))
@@ -601,7 +639,7 @@ def iter_samples(
     urls: str | Iterable[str],
     skip_bad: bool = False,
     counter: SkipCounter | None = None,
-    num_classes: int = len(CLASSES),
+    num_classes: int | None = None,
     keys: set[str] | None = None,
     occupancy_classes: int | None = None,
 ) -> Iterator[dict]:
@@ -610,8 +648,9 @@ def iter_samples(
     Bad samples raise :class:`SampleError` (naming shard, key and field), or with ``skip_bad`` are
     skipped, counted in ``counter`` and logged (a truncated or unreadable shard counts once and its
     remaining samples are lost). ``keys`` limits decoding to those sample keys. Shard counts come from
-    the ``index.json`` beside the shards (see :func:`shard_counts`); the class counts are the set's
-    (pass ``**class_counts(read_index(folder))``, see :func:`class_counts`).
+    the ``index.json`` beside the shards (see :func:`shard_counts`), and so do the class counts labels and
+    boxes are checked against when ``num_classes`` is None (:func:`index_class_counts`; ``occupancy_classes``
+    None then takes the index's too); pass ``num_classes`` (and ``occupancy_classes``) to check against others.
     """
     return iter(sample_pipeline(expand_urls(urls), skip_bad, counter, num_classes, keys, None, occupancy_classes))
 
@@ -656,19 +695,20 @@ def rewrite_shard(
     src: str | os.PathLike,
     transform: Callable[[dict], dict],
     dst: str | os.PathLike | None = None,
-    num_classes: int = len(CLASSES),
+    num_classes: int | None = None,
     occupancy_classes: int | None = None,
 ) -> dict[str, Any]:
     """Rewrite one shard atomically in schema v2, every sample through ``transform``.
 
-    Reads ``src`` completely (validated, truncation checked against its ``index.json``) and writes
-    ``transform(sample)`` for each sample, in order, with :func:`write_shard` to ``dst`` (default:
-    ``src`` itself); ``dst`` changes only when every sample was read and written. ``transform`` must
-    keep the sample's key (it may add, replace or drop fields) and its result must pass the schema.
-    The index is not touched: record changes with :func:`update_index` (and ``schema_version: 2`` once
-    every shard of a v1 set is rewritten). Returns what :func:`write_shard` returns.
+    Reads ``src`` completely (validated; truncation, and the class counts unless ``num_classes`` is given,
+    checked against its ``index.json``) and writes ``transform(sample)`` for each sample, in order, with
+    :func:`write_shard` to ``dst`` (default: ``src`` itself); ``dst`` changes only when every sample was read
+    and written. ``transform`` must keep the sample's key (it may add, replace or drop fields) and its result
+    must pass the schema. The index is not touched: record changes with :func:`update_index` (and
+    ``schema_version: 2`` once every shard of a v1 set is rewritten). Returns what :func:`write_shard` returns.
     """
     src = Path(src)
+    num_classes, occupancy_classes = _class_counts_or_index([str(src)], num_classes, occupancy_classes)
 
     def transformed() -> Iterator[dict]:
         for sample in iter_shard(str(src), num_classes=num_classes, occupancy_classes=occupancy_classes):
@@ -688,6 +728,7 @@ __all__ = [
     "class_counts",
     "decode_samples",
     "expand_urls",
+    "index_class_counts",
     "index_urls",
     "iter_samples",
     "iter_shard",
