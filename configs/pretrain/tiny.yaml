@@ -3,8 +3,10 @@
 # N_g = 64 (8×8), K_s = K_a = 4, batch 4, λ_LPIPS = 0, λ_point 0.5, no dual mask. 420 steps, capped at 5.5 minutes:
 # on 2 idle cores the run takes 2.3–2.9 steps/s with data loading, validation, logging and checkpoints, so `make demo`
 # (fit + verdict) ends after about 3 minutes (session 10: 2 min 48 s with .venv and the data in place, 4 min 22 s
-# from a fresh clone, set-up included; session 11: 4 min 43 s, the same scores). The built-in synthetic set (256
-# training clips, 32 val, 32 test; 64² shards, resized to 32² on loading) is generated under data/synth on first use.
+# from a fresh clone, set-up included; session 11: 4 min 43 s, the same scores; session 12, on an AVX-512 AMD EPYC
+# whose numpy and torch round the generated set's last bits differently: 4 min 6 s, context 17.23 / target 15.47 dB,
+# rotation 25.1 / 13.3°). The built-in synthetic set (256 training clips, 32 val, 32 test; 64² shards, resized to 32²
+# on loading) is generated under data/synth on first use.
 #   unisplat fit --config configs/pretrain/tiny.yaml
 # Settings that make this budget learn (the paper config keeps the DESIGN defaults). "val" below = 8 validation
 # scenes after 300 steps, each setting added in turn; 10-minute numbers: tools/bench/learning_report.py (29 scenes).
@@ -144,6 +146,19 @@
 # cameras, so the predicted pose costs 1.0 / 1.7 dB; and the pose's mean error comes from the widest turns: on the
 # 10-minute checkpoint the 7 of 29 val pairs that turn by 61–87° (the views then share little; FoV 55–75°) hold 64 %
 # of the summed rotation error, their predicted turn (about the vertical) being 0–25°; the other 22 average 11.3°.
+# Also rejected (issue 23, session 12, on the AMD machine above; 420 steps, `unisplat verdict` on the 29 val scenes, 1
+# thread; this config at seed 0: 17.19 / 15.50 dB, rotation 24.8 / 13.5°, AUC@20 0.102; its 10-minute report there, 2
+# threads, 1,595 steps: 17.08 / 15.64 dB = +3.33 / +2.01, AbsRel 0.62× (point head 0.58×), rotation 0.82× / 0.70×
+# identity's). On the 420-step checkpoint the 8 val pairs turning by more than 45° are predicted to turn 0.14× as far
+# (yaw), with the right sign in 6 of 8: the L2-like Huber (δ 1 on quaternion entries of ~0.5) pulls an uncertain turn to
+# the mean. L_pose with Huber δ 0.1 (near L1) and lambda_pose 500: 17.14 / 15.29 dB, 22.9 / 12.8° (wide turns 0.24×;
+# seed 1 17.01 / 15.24 dB, 22.9 / 13.4°, this config's seed 1 in session 11 17.05 / 15.32, 24.5 / 11.4°); with
+# lambda_pose 200 17.17 / 15.37 dB, 23.0 / 13.1°. But in the 10-minute report (1 thread, run side by side with this
+# config: 1,387 against 1,399 steps) it loses: 16.98 / 15.65 dB, 25.7 / 12.2° against 17.20 / 15.64 dB, 24.2 / 12.5°.
+# Also at 10 minutes (run side by side, 1,142 / 1,160 steps, slowed by tests run beside them): weight_decay 0.3 17.12 /
+# 15.74 dB, 23.8 / 13.1°; lr 2e-3 16.87 / 15.62 dB, 23.8 / 14.4° — within the spread. A second estimate of the pose,
+# PnP-RANSAC on the point head's view-1 points (they are in view 0's frame) at C_final's intrinsics, is worse than
+# C_final: 29.4 / 13.7° on the 10-minute checkpoint.
 seed_everything: 0
 trainer:
   accelerator: cpu
