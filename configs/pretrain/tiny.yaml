@@ -156,9 +156,10 @@
 # lambda_pose 200 17.17 / 15.37 dB, 23.0 / 13.1°. But in the 10-minute report (1 thread, run side by side with this
 # config: 1,387 against 1,399 steps) it loses: 16.98 / 15.65 dB, 25.7 / 12.2° against 17.20 / 15.64 dB, 24.2 / 12.5°.
 # Also at 10 minutes (run side by side, 1,142 / 1,160 steps, slowed by tests run beside them): weight_decay 0.3 17.12 /
-# 15.74 dB, 23.8 / 13.1°; lr 2e-3 16.87 / 15.62 dB, 23.8 / 14.4° — within the spread. A second estimate of the pose,
-# PnP-RANSAC on the point head's view-1 points (they are in view 0's frame) at C_final's intrinsics, is worse than
-# C_final: 29.4 / 13.7° on the 10-minute checkpoint.
+# 15.74 dB, 23.8 / 13.1°; lr 2e-3 16.87 / 15.62 dB, 23.8 / 14.4°; camera heads with 4 iterations and 2 trunk blocks
+# (1,046 steps) 17.18 / 15.60 dB, 24.0 / 13.6° against this config's seed 1 run beside it (1,039 steps) 16.98 / 15.66
+# dB, 24.7 / 12.8° — within the spread. A second estimate of the pose, PnP-RANSAC on the point head's view-1 points
+# (they are in view 0's frame) at C_final's intrinsics, is worse than C_final: 29.4 / 13.7° on the 10-minute checkpoint.
 seed_everything: 0
 trainer:
   accelerator: cpu
