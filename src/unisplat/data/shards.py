@@ -269,6 +269,27 @@ def class_counts(index: dict[str, Any] | None) -> dict[str, int | None]:
     return {"num_classes": len(index["classes"]), "occupancy_classes": None if occupancy is None else len(occupancy)}
 
 
+def _is_local(url: str) -> bool:
+    return "://" not in url and not url.startswith("pipe:")
+
+
+def _indexes_beside(urls: Iterable[str], strict: bool = True) -> dict[Path, dict | None]:
+    """The ``index.json`` of each local shard URL's folder, in first-seen order; None where the folder has none,
+    or (``strict`` False) where it is unreadable, which ``strict`` raises (:func:`read_index`)."""
+    indexes: dict[Path, dict | None] = {}
+    for url in urls:
+        folder = Path(url).parent
+        if not _is_local(url) or folder in indexes:
+            continue
+        try:
+            indexes[folder] = read_index(folder) if (folder / INDEX_FILE).is_file() else None
+        except ValueError:
+            if strict:
+                raise
+            indexes[folder] = None
+    return indexes
+
+
 def index_class_counts(urls: Iterable[str]) -> dict[str, int | None]:
     """The class counts (:func:`class_counts`) of the shard set ``urls`` belong to, read from the ``index.json``
     beside each local shard; :data:`CLASSES`' where no shard has one (``pipe:`` and remote URLs, loose tars).
@@ -277,22 +298,14 @@ def index_class_counts(urls: Iterable[str]) -> dict[str, int | None]:
         ValueError: an ``index.json`` there is unreadable (see :func:`read_index`), or the shards come from
             sets whose class lists differ in length (their samples cannot be checked against one count).
     """
-    found: dict[Path, dict[str, int | None]] = {}
-    for url in urls:
-        if "://" in url or url.startswith("pipe:"):
-            continue
-        folder = Path(url).parent
-        if folder not in found and (folder / INDEX_FILE).is_file():
-            found[folder] = class_counts(read_index(folder))
-    counts = list(found.values())
-    for folder, other in found.items():
-        if other != counts[0]:
-            first = next(iter(found))
+    found = [(folder, class_counts(index)) for folder, index in _indexes_beside(urls).items() if index is not None]
+    for folder, counts in found[1:]:
+        if counts != found[0][1]:
             raise ValueError(
-                f"{folder / INDEX_FILE}: class counts {other} differ from {first / INDEX_FILE}'s {counts[0]}; "
+                f"{folder / INDEX_FILE}: class counts {counts} differ from {found[0][0] / INDEX_FILE}'s {found[0][1]}; "
                 "read the two sets separately, or pass num_classes (and occupancy_classes) explicitly"
             )
-    return counts[0] if counts else class_counts(None)
+    return found[0][1] if found else class_counts(None)
 
 
 def _class_counts_or_index(
@@ -376,19 +389,13 @@ def shard_counts(urls: Iterable[str], warn: bool = True) -> dict[str, int]:
     others, with ``warn``, a warning says once per process and first URL that a tar cut cleanly between
     two samples cannot be detected there.
     """
+    urls = list(urls)
     counts: dict[str, int] = {}
-    indexes: dict[Path, dict | None] = {}
+    indexes = _indexes_beside(urls, strict=False)
     uncounted = []
     for url in urls:
-        local = "://" not in url and not url.startswith("pipe:")
-        folder = Path(url).parent
-        if local and folder not in indexes:
-            try:
-                index = read_index(folder) if (folder / INDEX_FILE).is_file() else None
-            except ValueError:
-                index = None
-            indexes[folder] = index
-        index = indexes.get(folder) if local else None
+        local = _is_local(url)
+        index = indexes.get(Path(url).parent) if local else None
         name = Path(url).name
         if index is not None and index.get("shard_samples") is not None and name in index["shards"]:
             counts[url] = index["shard_samples"][index["shards"].index(name)]
