@@ -5,8 +5,9 @@
 # (fit + verdict) ends after about 3 minutes (session 10: 2 min 48 s with .venv and the data in place, 4 min 22 s
 # from a fresh clone, set-up included; session 11: 4 min 43 s, the same scores; session 12, on an AVX-512 AMD EPYC
 # whose numpy and torch round the generated set's last bits differently: 4 min 6 s, context 17.23 / target 15.47 dB,
-# rotation 25.1 / 13.3°). The built-in synthetic set (256 training clips, 32 val, 32 test; 64² shards, resized to 32²
-# on loading) is generated under data/synth on first use.
+# rotation 25.1 / 13.3°; session 13, the same CPU: 5 min 14 s, the same scores to 0.01). The built-in synthetic
+# set (256 training clips, 32 val, 32 test; 64² shards, resized to 32² on loading) is generated under data/synth on
+# first use.
 #   unisplat fit --config configs/pretrain/tiny.yaml
 # Settings that make this budget learn (the paper config keeps the DESIGN defaults). "val" below = 8 validation
 # scenes after 300 steps, each setting added in turn; 10-minute numbers: tools/bench/learning_report.py (29 scenes).
@@ -160,6 +161,10 @@
 # (1,046 steps) 17.18 / 15.60 dB, 24.0 / 13.6° against this config's seed 1 run beside it (1,039 steps) 16.98 / 15.66
 # dB, 24.7 / 12.8° — within the spread. A second estimate of the pose, PnP-RANSAC on the point head's view-1 points
 # (they are in view 0's frame) at C_final's intrinsics, is worse than C_final: 29.4 / 13.7° on the 10-minute checkpoint.
+# Also rejected (session 13, test time, the demo checkpoint): C_final averaged over both view orders (the pair fed
+# reversed, its rotation inverted, the chordal mean of the two) 23.6 / 13.3° against 25.1 / 13.3° (reversed alone
+# 23.9 / 15.4°); the 7 pairs turning by 61–87° keep errors of 31–77° (predicted turns 8–44°), so a second look
+# at the same two views does not find the wide turns, and the renders would not change.
 seed_everything: 0
 trainer:
   accelerator: cpu
