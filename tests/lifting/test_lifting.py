@@ -129,6 +129,39 @@ def test_matches_a_per_voxel_loop_and_chunking_changes_nothing():
     assert torch.allclose(d1.volume, d2.volume, atol=1e-12)
 
 
+def test_depth_weight_reads_the_depth_map_at_the_voxels_own_pixel_up_to_the_image_border():
+    """d_v is the depth map (its own size) at the voxel's pixel, nearest: a per-voxel loop, border voxels included."""
+    torch.manual_seed(1)
+    grid = VoxelGrid(origin=(-0.9, -0.9, 0.0), voxel_size=0.15, dims=(12, 12, 6))
+    b, v, c, hw = 1, 2, 2, (16, 20)
+    feats = torch.randn(b, v, c, 4, 5, dtype=torch.float64)  # 4×5 patch grid: a half patch is 2 px
+    V = torch.stack([_pose((0.3 * i, -1.6, 0.05 * i), (0.2 * i, -2.0, 0.6)) for i in range(v)])[None].double()
+    K = torch.tensor([[12.0, 0, 10.0], [0, 12.0, 8.0], [0, 0, 1]], dtype=torch.float64).expand(b, v, 3, 3)
+    depth = 1.0 + 2.5 * torch.rand(b, v, *hw, dtype=torch.float64)  # full-resolution depth, every pixel different
+    sigma = 0.7
+    out = lift_features(feats, V, K, hw, grid, depth=depth, depth_sigma=sigma)
+    centres = grid.centres(dtype=torch.float64).reshape(-1, 3)
+    ref = torch.zeros(c, len(centres), dtype=torch.float64)
+    cnt = torch.zeros(len(centres), dtype=torch.float64)
+    border = 0
+    for n, X in enumerate(centres):
+        for vi in range(v):
+            cam = V[0, vi, :3, :3] @ X + V[0, vi, :3, 3]
+            if cam[2] <= 1e-2:
+                continue
+            u = float(K[0, vi, 0, 0] * cam[0] / cam[2] + K[0, vi, 0, 2])
+            vv = float(K[0, vi, 1, 1] * cam[1] / cam[2] + K[0, vi, 1, 2])
+            if 0 <= u < hw[1] and 0 <= vv < hw[0]:
+                d = depth[0, vi, int(vv), int(u)]  # the pixel the voxel falls in
+                border += not (2 <= u < hw[1] - 2 and 2 <= vv < hw[0] - 2)
+                ref[:, n] += _bilinear_border(feats[0, vi], u, vv, hw) * torch.exp(-0.5 * ((cam[2] - d) / sigma) ** 2)
+                cnt[n] += 1
+    ref = ref / cnt.clamp_min(1)
+    assert border > 20  # voxels in the outer half-patch band, where the feature sample is clamped
+    assert torch.allclose(out.volume.reshape(c, -1), ref, atol=1e-9)
+    assert torch.equal(out.count.reshape(-1), cnt)
+
+
 def test_two_views_average_and_gradient_reaches_the_features():
     V0 = _pose((0.0, -math.pi / 2, 0.0), (0.0, -3.0, 1.0))  # camera looking along +y
     V1 = _pose((math.pi, -math.pi / 2, 0.0), (0.0, 3.0, 1.0))  # looking along -y

@@ -144,10 +144,14 @@ def lift_features(
                 sampled = F.grid_sample(feats, coords, mode="bilinear", padding_mode="zeros", align_corners=False)
                 acc = acc + sampled.reshape(b, nv, c, -1).sum(1)
             else:
+                # d_v at the voxel's own pixel, clamped to the depth map's own outermost texel centres (the feature
+                # map's limits would read it up to half a patch inwards; nearest sampling keeps edge pixels exact)
+                hd, wd = depth.shape[-2:]
+                pixel = torch.stack([gx.clamp(-1 + 1 / wd, 1 - 1 / wd), gy.clamp(-1 + 1 / hd, 1 - 1 / hd)], -1)
+                pixel = pixel.reshape(b * nv, 1, -1, 2)
+                dmap = depth[:, sl].reshape(b * nv, 1, *depth.shape[-2:]).to(geo)
+                d = F.grid_sample(dmap, pixel, mode="nearest", align_corners=False).reshape(b, nv, -1)
                 coords = torch.stack([gx.clamp(-lim_x, lim_x), gy.clamp(-lim_y, lim_y)], -1).reshape(b * nv, 1, -1, 2)
-                d = F.grid_sample(
-                    depth[:, sl].reshape(b * nv, 1, *depth.shape[-2:]).to(geo), coords, mode="nearest", align_corners=False
-                ).reshape(b, nv, -1)
                 weight = seen & (d > 0) & torch.isfinite(d)
                 weight = weight.to(geo) * torch.exp(-0.5 * ((z - d) / sigma) ** 2)
                 sampled = F.grid_sample(feats, coords.to(feats.dtype), mode="bilinear", padding_mode="border", align_corners=False)
