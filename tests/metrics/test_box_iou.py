@@ -97,6 +97,33 @@ def test_nested_boxes_give_the_volume_ratio():
     assert box3d_iou(container, flush).item() == pytest.approx(0.5, abs=1e-12)
 
 
+def test_nearly_coplanar_faces_are_counted_once_whatever_their_tilt_or_offset():
+    """Boxes that almost share faces (a prediction close to its ground truth, a float32 round trip): the IoU stays
+    near 1 and follows the geometry, however small the tilt or offset between the face planes."""
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3] = torch.from_numpy(Rotation.from_euler("ZXY", [0.7, 0.3, -0.2]).as_matrix())
+    T[:3, 3] = torch.tensor([1.0, 2.0, 0.5])
+    w, l = 1.0, 0.8
+    gt = torch.tensor([[0.0, 0.0, 0.0, w, l, 0.6, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    for theta in (1e-12, 1e-9, 1e-6, 2e-5, 1e-3):  # a yaw about the shared centre: first order in θ
+        turned = gt.clone()
+        turned[0, 6] = theta
+        expected = 1 - (w * w + l * l) * theta / (2 * w * l)
+        iou = box3d_iou(transform_boxes(gt, T), transform_boxes(turned, T)).item()
+        assert iou == pytest.approx(expected, abs=1e-7 + 10 * theta**2), theta
+    for delta in (1e-13, 1e-11, 1e-9, 1e-7):  # one face moved out or in along its normal by delta
+        for sign in (1.0, -1.0):
+            moved = gt.clone()
+            moved[0, 3] += 2 * sign * delta
+            moved[0, 0] += sign * delta
+            expected = min(w, w + 2 * sign * delta) / max(w, w + 2 * sign * delta)
+            iou = box3d_iou(transform_boxes(gt, T), transform_boxes(moved, T)).item()
+            assert iou == pytest.approx(expected, abs=1e-12), (delta, sign)
+    boxes = _boxes(200, 11)
+    rounded = box3d_iou(boxes, boxes.float().double()).diagonal()
+    assert rounded.min() > 1 - 1e-5
+
+
 def test_identity_symmetry_and_rigid_invariance():
     a, b = _boxes(30, 7), _boxes(25, 8)
     torch.testing.assert_close(box3d_iou(a, a).diagonal(), torch.ones(30, dtype=torch.float64), atol=1e-10, rtol=0)

@@ -4,10 +4,12 @@ The intersection of two boxes A and B is a convex polyhedron whose boundary is (
 face of A clipped by B's six half-spaces and each face of B clipped by A's (Sutherland–Hodgman, batched
 over box pairs). Its volume follows from the divergence theorem, V = ⅓ Σ_f area_f · (n_f · (q_f − o)),
 with n_f the outward normal of face f, q_f a point on it and o any origin (B's centre, for precision).
-Where a face of B lies in the plane of a face of A with the same outward normal, the overlap would be
-counted twice, so B's face is dropped (A's clipped face already covers it); faces in the same plane with
-opposite normals (touching boxes) cancel. Zero-size boxes have zero volume and IoU 0, also with
-themselves (the union is empty). Computed in float64.
+Where faces of A and B (nearly) share a plane and face the same way, each part of that boundary must be
+counted once: A's faces keep what lies within ``_PLANE_EPS`` outside B's planes, B's faces only what
+lies more than ``_PLANE_EPS`` inside A's same-facing planes, so the two clipped faces tile the shared
+plane whatever the tilt or offset between them (exactly coplanar: A's face alone; slightly tilted: each
+keeps its side). Faces in the same plane with opposite normals (touching boxes) both stay and cancel.
+Zero-size boxes have zero volume and IoU 0, also with themselves (the union is empty). Computed in float64.
 """
 
 from __future__ import annotations
@@ -19,8 +21,7 @@ from torch import Tensor
 from unisplat.geometry.boxes import BOX_DIM, box_rotation
 
 _PAIR_CHUNK = 2048
-_PLANE_EPS = 1e-12  # metres: points this close to a clipping plane count as inside it
-_COPLANAR_EPS = 1e-9
+_PLANE_EPS = 1e-12  # metres: how far outside a plane of B a point of A's faces still counts as inside it
 
 
 def _planes(centre: Tensor, R: Tensor, half: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -90,20 +91,19 @@ def _intersection_volume(a: Tensor, b: Tensor) -> Tensor:
     # faces of A clipped by B, faces of B clipped by A: [p, 12, 4, 3] and the clipping planes [p, 12, 6, ...]
     faces = torch.cat([faces_a, faces_b], dim=1).reshape(p * 12, 4, 3)
     clip_n = torch.cat([nb[:, None].expand(-1, 6, -1, -1), na[:, None].expand(-1, 6, -1, -1)], dim=1).reshape(p * 12, 6, 3)
-    clip_d = torch.cat([db[:, None].expand(-1, 6, -1), da[:, None].expand(-1, 6, -1)], dim=1).reshape(p * 12, 6)
+    # B's faces stop _PLANE_EPS inside A's planes that face their way (``_clip`` adds +_PLANE_EPS to every offset),
+    # so near a shared plane the part A's face keeps is not counted again (module docstring)
+    same_way = (nb[:, :, None, :] * na[:, None, :, :]).sum(-1) > 0  # [p, 6 (face of b), 6 (plane of a)]
+    db_faces = db[:, None].expand(-1, 6, -1)
+    da_faces = da[:, None, :] - 2 * _PLANE_EPS * same_way.to(da.dtype)
+    clip_d = torch.cat([db_faces, da_faces], dim=1).reshape(p * 12, 6)
     count = torch.full((p * 12,), 4, dtype=torch.long, device=a.device)
     for j in range(6):
         faces, count = _clip(faces, count, clip_n[:, j], clip_d[:, j])
     face_n = torch.cat([na, nb], dim=1)  # [p, 12, 3]
     face_d = torch.cat([da, db], dim=1)  # [p, 12]: n · q_f relative to the origin
     area = _polygon_area(faces, count, face_n.reshape(-1, 3)).reshape(p, 12)
-    # a face of B coplanar with a face of A and facing the same way duplicates A's clipped face
-    same_dir = (nb[:, :, None, :] * na[:, None, :, :]).sum(-1) > 1 - _COPLANAR_EPS  # [p, 6 (b), 6 (a)]
-    scale = 1.0 + a[:, None, None, 3:6].abs().amax(-1) + b[:, None, None, 3:6].abs().amax(-1)
-    same_plane = (db[:, :, None] - da[:, None, :]).abs() < _COPLANAR_EPS * scale
-    duplicate = (same_dir & same_plane).any(-1)  # [p, 6]
-    weight = torch.cat([torch.ones_like(duplicate, dtype=area.dtype), (~duplicate).to(area.dtype)], dim=1)
-    return (weight * area * face_d).sum(1) / 3
+    return (area * face_d).sum(1) / 3
 
 
 def box3d_iou(a: Float[Tensor, "n 9"], b: Float[Tensor, "m 9"]) -> Float[Tensor, "n m"]:
