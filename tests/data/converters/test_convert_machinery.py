@@ -97,6 +97,27 @@ def test_scenes_are_written_resumably_and_a_killed_run_rerun_gives_the_same_set(
     assert all(s["meta"]["height"] == 8 for s in iter_samples(index_urls(tmp_path / "out" / "train")))
 
 
+def test_a_scene_is_resumed_only_from_the_same_source_files(tmp_path):
+    """Another source, or changed files, converted into the same --out redo the scene (same name, same options)."""
+    opts = ConvertOptions(res=(16, 16), views=2)
+    write_transforms(tmp_path / "A" / "room", make_capture(seed=0, views=4), depth=False)
+    write_transforms(tmp_path / "B" / "room", make_capture(seed=5, views=4), depth=False)
+
+    def cameras(out: Path) -> list:
+        return [s["cams"].tolist() for s in iter_samples(index_urls(out / "train"))]
+
+    convert("transforms", tmp_path / "B", tmp_path / "b_only", opts, progress=False)
+    first = convert("transforms", tmp_path / "A", tmp_path / "out", opts, progress=False)
+    assert first["scenes"]["resumed"] == 0 and cameras(tmp_path / "out") != cameras(tmp_path / "b_only")
+    assert convert("transforms", tmp_path / "A", tmp_path / "out", opts, progress=False)["scenes"]["resumed"] == 1
+    other = convert("transforms", tmp_path / "B", tmp_path / "out", opts, progress=False)
+    assert other["scenes"]["resumed"] == 0 and cameras(tmp_path / "out") == cameras(tmp_path / "b_only")
+    image = next(p for p in sorted((tmp_path / "B" / "room").rglob("*.png")))
+    stat = image.stat()
+    os.utime(image, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))  # the file was rewritten
+    assert convert("transforms", tmp_path / "B", tmp_path / "out", opts, progress=False)["scenes"]["resumed"] == 0
+
+
 def test_limit_and_the_report_account_for_every_frame(tmp_path):
     src = three_scenes(tmp_path / "src")
     report = convert("transforms", src, tmp_path / "out", ConvertOptions(res=(16, 16), views=4, limit=1), progress=False)

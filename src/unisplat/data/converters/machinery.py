@@ -194,12 +194,33 @@ def _clips(views: Iterator[ViewData], n: int, size: int, budget: int | None) -> 
         yield list(window)
 
 
+def _file_state(path: Path | None) -> list:
+    if path is None:
+        return [None]
+    try:
+        st = Path(path).stat()
+    except OSError:
+        return [str(path), None]
+    return [str(path), st.st_size, st.st_mtime_ns]
+
+
+def scene_identity(scene: Scene, fmt: str) -> str:
+    """What a finished scene was converted from: the format, the scene's source and every frame's id, image,
+    depth and label files (path, size, modification time). A resumed scene must match it, so converting another
+    source, another format or changed files into the same ``--out`` redoes the scene instead of keeping the old."""
+    frames = [[f.id, _file_state(f.image), _file_state(f.depth), _file_state(f.label)] for f in scene.frames]
+    skipped = [[s.id, s.reason] for s in scene.skipped]
+    blob = json.dumps([fmt, scene.name, scene.source, frames, skipped], sort_keys=True, default=str)
+    return hashlib.sha1(blob.encode()).hexdigest()
+
+
 class _SceneJob:
     """Convert one scene into ``folder`` (a shard set) and close it with ``scene_report.json``."""
 
     def __init__(self, scene: Scene, folder: Path, options: ConvertOptions, budget: int | None, reader, progress,
-                 classes=CLASSES, index_meta: dict | None = None):
+                 classes=CLASSES, index_meta: dict | None = None, identity: str = ""):
         self.scene, self.folder, self.options, self.budget = scene, folder, options, budget
+        self.identity = identity
         self.classes, self.index_meta = list(classes), dict(index_meta or {})
         self.reader, self.progress = reader, progress
         self.skipped: list[FrameSkip] = list(scene.skipped)
@@ -253,7 +274,8 @@ class _SceneJob:
             index = self._publish()
         unused = self.usable - len(self.used)
         report = {
-            "scene": self.scene.name, "slug": slug, "source": self.scene.source, "options": opts.fingerprint(),
+            "scene": self.scene.name, "slug": slug, "source": self.scene.source, "source_identity": self.identity,
+            "options": opts.fingerprint(),
             "budget": self.budget, "clips": clips, "frames_listed": len(self.scene.frames) + len(self.scene.skipped),
             "frames_in_clips": len(self.used), "frames_not_in_a_clip": unused,
             "skipped": [asdict(s) for s in self.skipped], "conventions": dict(self.conventions),
@@ -274,12 +296,18 @@ class _SceneJob:
         return {**index, "shards": names}
 
 
-def _resumable(folder: Path, options: ConvertOptions, budget: int | None) -> dict | None:
-    """The scene's report when it was completed with the same options (and its shard set is intact)."""
+def _resumable(folder: Path, options: ConvertOptions, budget: int | None, identity: str) -> dict | None:
+    """The scene's report when it was completed from the same source files (:func:`scene_identity`) with the same
+    options (and its shard set is intact)."""
     path = folder / SCENE_REPORT
     if not path.is_file():
         return None
-    report = json.loads(path.read_text())
+    try:
+        report = json.loads(path.read_text())
+    except ValueError:  # a report from an interrupted or foreign write: redo the scene
+        return None
+    if not isinstance(report, dict) or report.get("source_identity") != identity:
+        return None
     if report.get("options") != options.fingerprint() or report.get("budget") != budget:
         return None
     split_dir = folder.parent.parent
@@ -381,13 +409,14 @@ def convert(fmt: str, src: str | Path, out: str | Path, options: ConvertOptions 
                 bar.update(len(scene.frames))
                 continue
             folder = split_dir / SCENES_DIR / scene_slug(scene.name)
-            report = _resumable(folder, options, budget)
+            identity = scene_identity(scene, fmt)
+            report = _resumable(folder, options, budget, identity)
             if report is not None:
                 report["resumed"] = True
                 bar.update(len(scene.frames))
             else:
                 report = _SceneJob(scene, folder, options, budget, reader, bar, getattr(module, "CLASSES", CLASSES),
-                                   module.index_meta() if hasattr(module, "index_meta") else None).run()
+                                   module.index_meta() if hasattr(module, "index_meta") else None, identity).run()
             made += report["clips"]
             reports.append(report)
     finally:
