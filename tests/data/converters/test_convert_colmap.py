@@ -48,16 +48,18 @@ def test_a_colmap_model_converts_with_exact_cameras_and_a_tracks_evaluation_inde
         assert entry is None
 
 
-@pytest.mark.parametrize("model", ["SIMPLE_RADIAL", "RADIAL", "OPENCV", "OPENCV_FISHEYE"])
-def test_colmap_distortion_models_are_undistorted(tmp_path, model):
+@pytest.mark.parametrize("case", ["SIMPLE_RADIAL", "RADIAL", "OPENCV", "OPENCV_FISHEYE", "OPENCV_FISHEYE k=0"])
+def test_colmap_distortion_models_are_undistorted(tmp_path, case):
     cap = smooth(make_capture(seed=61, views=2, hw=(60, 80), shift=(0, 0)))
     f, cx, cy = cap.K[0, 0, 0], cap.K[0, 0, 2], cap.K[0, 1, 2]
+    model = case.split()[0]  # "k=0": a fisheye with zero coefficients is still equidistant, not a pinhole
     params, distort, coeffs = {
         "SIMPLE_RADIAL": ([f, cx, cy, -0.15], distort_opencv, (-0.15, 0.0, 0.0, 0.0)),
         "RADIAL": ([f, cx, cy, -0.4, 0.1], distort_opencv, (-0.4, 0.1, 0.0, 0.0)),
         "OPENCV": ([f, f, cx, cy, -0.4, 0.1, 0.002, -0.001], distort_opencv, (-0.4, 0.1, 0.002, -0.001)),
         "OPENCV_FISHEYE": ([f, f, cx, cy, -0.1, 0.01, 0.0, 0.0], distort_fisheye, (-0.1, 0.01, 0.0, 0.0)),
-    }[model]
+        "OPENCV_FISHEYE k=0": ([f, f, cx, cy, 0.0, 0.0, 0.0, 0.0], distort_fisheye, (0.0, 0.0, 0.0, 0.0)),
+    }[case]
     images = [distorted_image(cap.rgb[i], cap.K[i], distort, coeffs) for i in range(2)]
 
     def error(name: str, model: str, params: list[float]) -> tuple[float, dict]:

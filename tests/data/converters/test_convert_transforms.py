@@ -121,12 +121,18 @@ def test_nerf_synthetic_rgba_without_extension_and_camera_angle_x(tmp_path):
     assert sample["meta"]["frames"] == ["images/frame_00001", "images/frame_00002", "images/frame_00003"]
 
 
-@pytest.mark.parametrize("model", ["OPENCV", "ngp_no_model", "OPENCV_FISHEYE"])
+@pytest.mark.parametrize(
+    "model", ["OPENCV", "ngp_no_model", "OPENCV_FISHEYE", "OPENCV_FISHEYE k=0", "ngp_is_fisheye k=0"]
+)
 def test_distorted_frames_are_undistorted_to_the_pinhole_image(tmp_path, model):
     cap = smooth(make_capture(seed=5, views=2, hw=(60, 80), shift=(0, 0)))
     if model == "OPENCV_FISHEYE":
         coeffs, distort = {"k1": -0.1, "k2": 0.01, "k3": 0.0, "k4": 0.0}, distort_fisheye
         extra, args = {"camera_model": "OPENCV_FISHEYE", **coeffs}, (-0.1, 0.01, 0.0, 0.0)
+    elif model.endswith("k=0"):  # a fisheye with zero coefficients is still equidistant (r = f·θ), not a pinhole
+        coeffs, distort = {"k1": 0.0, "k2": 0.0, "k3": 0.0, "k4": 0.0}, distort_fisheye
+        named = {"camera_model": "OPENCV_FISHEYE"} if model.startswith("OPENCV") else {"is_fisheye": True}
+        extra, args = named | coeffs, (0.0, 0.0, 0.0, 0.0)
     else:
         coeffs, distort = {"k1": -0.4, "k2": 0.1, "p1": 0.002, "p2": -0.001}, distort_opencv
         extra, args = ({"camera_model": "OPENCV"} if model == "OPENCV" else {}) | coeffs, (-0.4, 0.1, 0.002, -0.001)

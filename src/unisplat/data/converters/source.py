@@ -62,7 +62,9 @@ class Distortion:
 
     @property
     def is_identity(self) -> bool:
-        return not any(self.coeffs)
+        """A pinhole: radial-tangential with every coefficient zero. A fisheye with k1..k4 = 0 is still the
+        equidistant model (r = f·θ, not f·tan θ) and is undistorted."""
+        return self.model == "opencv" and not any(self.coeffs)
 
 
 @dataclass

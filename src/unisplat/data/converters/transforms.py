@@ -100,8 +100,9 @@ def distortion_of(where: str, values: dict) -> Distortion | None:
     """The frame's distortion from ``camera_model`` and its coefficients (see the module docstring)."""
     k = {name: _number(where, values, name, 0.0) for name in ("k1", "k2", "k3", "k4", "p1", "p2")}
     model = values.get("camera_model")
-    if model in ("OPENCV", "OPENCV_FISHEYE", None) and not any(k.values()):
-        return None  # all coefficients zero: a pinhole (what exporters write for undistorted images)
+    if (model == "OPENCV" or (model is None and not values.get("is_fisheye"))) and not any(k.values()):
+        return None  # all coefficients zero: a pinhole (what exporters write for undistorted images); a fisheye
+        # with k1..k4 = 0 is still the equidistant model (r = f·θ) and is undistorted below
     if model is None:
         if values.get("is_fisheye"):
             return Distortion("fisheye", (k["k1"], k["k2"], k["k3"], k["k4"]), "is_fisheye without camera_model")
