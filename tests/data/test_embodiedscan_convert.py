@@ -3,6 +3,8 @@ occupancy with its visibility masks, grounding items, and a pkl that would run c
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -166,6 +168,21 @@ def test_the_cli_converts_training_clips_as_seeded_draws(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["data", "convert", "embodiedscan", str(root), "--out", str(tmp_path / "x"), "--depth-scale", "0.001"])
     assert "depth shift" in capsys.readouterr().err
+
+
+def test_an_undecodable_image_or_depth_is_skipped_and_counted_not_a_crash(tmp_path, capsys):
+    from unisplat.cli import main
+
+    root = tmp_path / "release"
+    root.mkdir()
+    write_release(root)
+    (root / "scannet" / "posed_images" / "scene0000_00" / "00002.jpg").write_bytes(b"not a jpeg")
+    (root / "scannet" / "posed_images" / "scene0000_00" / "00004.png").write_bytes(b"not a png")
+    main(["data", "convert", "embodiedscan", str(root), "--out", str(tmp_path / "out"), "--split", "val",
+          "--views", "3", "--res", "12", "16", "--no-progress"])  # fmt: skip
+    out = capsys.readouterr().out
+    report = json.loads((tmp_path / "out" / "val" / "convert_report.json").read_text())
+    assert report["skipped_by_reason"] == {"unreadable_image": 1, "unreadable_depth": 1}, out
 
 
 def test_schema_takes_ignored_occupancy_voxels_and_multi_target_prompts():

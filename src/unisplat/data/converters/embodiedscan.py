@@ -293,8 +293,11 @@ def _depth_usable(image: ScanImage) -> bool:
     """Whether the depth image sees through the colour camera (its K scaled to the colour size matches)."""
     if image.depth_path is None or not image.depth_path.is_file() or not image.img_path.is_file():
         return image.depth_path is not None  # missing files: the machinery reports them
-    with Image.open(image.img_path) as rgb, Image.open(image.depth_path) as depth:
-        (W, H), (w, h) = rgb.size, depth.size
+    try:
+        with Image.open(image.img_path) as rgb, Image.open(image.depth_path) as depth:
+            (W, H), (w, h) = rgb.size, depth.size
+    except OSError:  # an undecodable file: the machinery's reader skips the frame and counts it by reason
+        return True
     scaled = np.diag([W / w, H / h, 1.0]) @ image.depth_K
     return bool(np.allclose(scaled, image.K, rtol=0.01, atol=0.01 * max(W, H)))
 
