@@ -214,3 +214,15 @@ def test_occupancy_labels_above_the_80_occupancy_classes_are_refused_when_the_se
         f"{tmp_path / 'val-000000.tar'}: sample 'bad': field 'occ': expected voxel indices >= 0 and labels in "
         f"[0, {n}] or 255 (ignored) for index.json's occupancy_classes ({n}), found label {n + 1}"
     )
+
+
+def test_a_malformed_grounding_file_is_named_in_the_error(tmp_path):
+    from unisplat.data.converters import ConvertOptions, FormatError, convert
+
+    root = tmp_path / "release"
+    root.mkdir()
+    write_release(root)
+    (root / "embodiedscan_val_vg.json").write_text("[{")
+    with pytest.raises(FormatError, match=r"embodiedscan: .*embodiedscan_val_vg\.json: unreadable JSON"):
+        convert("embodiedscan", root, tmp_path / "out", ConvertOptions(res=(12, 16), views=3, split="val"),
+                progress=False)

@@ -132,3 +132,16 @@ def test_unsafe_chunks_are_refused_and_missing_fields_are_named(tmp_path, caps):
     (tmp_path / "stage" / "index.json").write_text(json.dumps({key: "000009.torch"}))
     with pytest.raises(FormatError, match="names '000009.torch'"):
         convert("chunks", tmp_path / "stage", tmp_path / "out", ConvertOptions(res=(32, 32), views=4), progress=False)
+
+
+def test_malformed_index_files_are_named_in_the_error(tmp_path, caps):
+    write_stage(tmp_path / "stage", caps)
+    bad = tmp_path / "stage" / "index.json"
+    bad.write_text("{not json")
+    with pytest.raises(FormatError, match=r"chunks: .*index\.json: unreadable JSON"):
+        convert("chunks", tmp_path / "stage", tmp_path / "out", ConvertOptions(res=(32, 32), views=4), progress=False)
+    write_stage(tmp_path / "stage", caps)
+    (tmp_path / "stage" / "evaluation_index_re10k.json").write_text("[1, 2")
+    with pytest.raises(FormatError, match=r"chunks: .*evaluation_index_re10k\.json: unreadable JSON"):
+        convert("chunks", tmp_path / "stage", tmp_path / "out", ConvertOptions(res=(32, 32), views=4, split="test"),
+                progress=False)

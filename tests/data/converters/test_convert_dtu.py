@@ -6,13 +6,14 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 import torch
 from captures import make_capture
 from PIL import Image
 from test_convert_chunks import png_tensor
 from test_convert_transforms import expected_window, samples_of
 
-from unisplat.data.converters import ConvertOptions, convert
+from unisplat.data.converters import ConvertOptions, FormatError, convert
 from unisplat.data.shards import read_evaluation_index
 
 FIRST = 23  # the capture's views are DTU views 23..33
@@ -94,3 +95,11 @@ def test_dtu_mvsnet_cameras_follow_mvsplat_conventions_and_match_its_chunks(tmp_
         np.testing.assert_allclose(sample["cams"], ours["cams"], atol=1e-5)
         np.testing.assert_allclose(sample["K"], ours["K"], rtol=1e-5)
         np.testing.assert_array_equal(sample["rgb"], ours["rgb"])
+
+
+def test_a_malformed_evaluation_index_is_named_in_the_error(tmp_path):
+    write_dtu(tmp_path / "dtu", make_capture(seed=12, views=11))
+    (tmp_path / "dtu" / "evaluation_index_dtu_nctx2.json").write_text("{oops")
+    with pytest.raises(FormatError, match=r"dtu: .*evaluation_index_dtu_nctx2\.json: unreadable JSON"):
+        convert("dtu", tmp_path / "dtu", tmp_path / "out", ConvertOptions(res=(32, 32), views=3, split="test"),
+                progress=False)

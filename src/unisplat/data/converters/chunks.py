@@ -32,7 +32,6 @@ the image sizes and once more while its frames are converted).
 from __future__ import annotations
 
 import io
-import json
 import re
 import threading
 from pathlib import Path
@@ -43,7 +42,7 @@ from PIL import Image, UnidentifiedImageError
 
 from unisplat.safeload import load_torch_file
 
-from .source import FormatError, Frame, FrameSkip, Scene, UNREADABLE_IMAGE, natural_key, pinhole_K
+from .source import FormatError, Frame, FrameSkip, Scene, UNREADABLE_IMAGE, natural_key, pinhole_K, read_json
 
 INDEX_FILE = "index.json"
 REQUIRED = ("key", "timestamps", "cameras", "images")
@@ -102,7 +101,7 @@ def _chunk_files(src: Path) -> tuple[list[Path], dict[str, str] | None]:
         raise FormatError(f"chunks: {src}: no such file or folder")
     index = None
     if (src / INDEX_FILE).is_file():
-        index = json.loads((src / INDEX_FILE).read_text())
+        index = read_json(src / INDEX_FILE, "chunks")
         if not isinstance(index, dict) or not all(isinstance(v, str) for v in index.values()):
             raise FormatError(f"chunks: {src / INDEX_FILE}: expected {{key: chunk file name}}")
         files = [src / name for name in sorted(set(index.values()), key=natural_key)]
@@ -124,7 +123,7 @@ def _evaluation_index(src: Path, split: str) -> tuple[Path, dict] | None:
         return None
     if len(found) > 1:
         raise FormatError(f"chunks: {src} holds several evaluation indexes ({[p.name for p in found]}); keep one")
-    entries = json.loads(found[0].read_text())
+    entries = read_json(found[0], "chunks")
     if not isinstance(entries, dict):
         raise FormatError(f"chunks: {found[0]}: expected {{key: null | {{context, target, ...}}}}")
     return found[0], entries

@@ -28,14 +28,15 @@ name are counted (MVSplat evaluates 16 scans: 1, 8, 21, 30, 31, 34, 38, 40, 41, 
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from .chunks import NOT_IN_INDEX, NULL_ENTRY, entries_for, index_entry
-from .source import MISSING_IMAGE, UNREADABLE_IMAGE, FormatError, Frame, FrameSkip, Scene, natural_key, pinhole_K
+from .source import (
+    MISSING_IMAGE, UNREADABLE_IMAGE, FormatError, Frame, FrameSkip, Scene, natural_key, pinhole_K, read_json,
+)
 
 VIEWS = 49
 INTRINSIC_SCALE = 4.0  # MVSNet's cameras are for the 4x downsampled images
@@ -98,7 +99,7 @@ def _evaluation_index(src: Path, split: str) -> tuple[Path, dict] | None:
         return None
     if len(found) > 1:
         raise FormatError(f"dtu: {src} holds several evaluation indexes ({[p.name for p in found]}); keep one")
-    entries = json.loads(found[0].read_text())
+    entries = read_json(found[0], "dtu")
     if not isinstance(entries, dict):
         raise FormatError(f"dtu: {found[0]}: expected {{key: null | {{context, target, ...}}}}")
     return found[0], entries

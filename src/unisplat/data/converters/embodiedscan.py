@@ -41,7 +41,7 @@ import numpy as np
 from PIL import Image
 
 from unisplat.data.converters.embodiedscan_classes import DETECTION_CLASSES, DETECTION_SPLITS, OCCUPANCY_CLASSES
-from unisplat.data.converters.source import FormatError, Frame, Scene
+from unisplat.data.converters.source import FormatError, Frame, Scene, read_json
 from unisplat.safeload import load_plain_pickle
 
 CLASSES = DETECTION_CLASSES  # the shard set's class list (box class ids); occupancy has its own, in index.json
@@ -248,7 +248,7 @@ def clip_occupancy(rows: np.ndarray, masks: list[np.ndarray], ids: list[int]) ->
 
 def read_grounding(path: Path, scans: dict[str, Scan]) -> tuple[dict[str, list[dict]], Counter]:
     """Prompts per scan (box indices into ``Scan.boxes``) and the counts of skipped items by reason."""
-    items = json.loads(Path(path).read_text())
+    items = read_json(path, "embodiedscan")
     if not isinstance(items, list):
         raise EmbodiedScanError(f"{path}: expected a list of grounding items, got {type(items).__name__}")
     prompts: dict[str, list[dict]] = {}

@@ -49,7 +49,6 @@ from depth as well (``overlap``, ``tag``, ``overlap_source``), kept even outside
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -57,7 +56,7 @@ import numpy as np
 from unisplat.classes import CLASSES
 
 from .labels import LABELS_TSV, LabelMap
-from .source import MISSING_IMAGE, FormatError, Frame, FrameSkip, Scene, natural_key, pose_problem
+from .source import MISSING_IMAGE, FormatError, Frame, FrameSkip, Scene, natural_key, pose_problem, read_json
 
 IMAGE_SUFFIXES = (".jpg", ".png", ".jpeg", ".JPG", ".PNG")
 LLFF_HOLD, TEST_IDS = 8, (1, 4)  # LSM TestDataset defaults (commit 7018179)
@@ -220,10 +219,7 @@ def _selected_seqs(src: Path, split: str) -> dict[str, list] | None:
     path = src / f"selected_seqs_{split}.json"
     if not path.is_file():
         return None
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError) as err:
-        raise FormatError(f"scannet: {path}: unreadable JSON ({err})") from err
+    data = read_json(path, "scannet")
     if not isinstance(data, dict) or not all(isinstance(v, list) for v in data.values()):
         raise FormatError(f"scannet: {path}: expected {{scene: [frame id, ...]}}")
     for scene, ids in data.items():

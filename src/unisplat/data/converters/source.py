@@ -10,6 +10,7 @@ Frames a format cannot use (a non-finite pose, a listed image that is not there)
 
 from __future__ import annotations
 
+import json
 import math
 import re
 from dataclasses import dataclass, field
@@ -35,6 +36,14 @@ _RIGID_TOL = 1e-4
 
 class FormatError(ValueError):
     """A required file or field of the source is missing or malformed; the message names it."""
+
+
+def read_json(path: Path, fmt: str):
+    """A source's JSON file, or a :class:`FormatError` naming the format, the file and the parse error."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError) as err:
+        raise FormatError(f"{fmt}: {path}: unreadable JSON ({err})") from err
 
 
 @dataclass(frozen=True)
@@ -201,4 +210,5 @@ __all__ = [
     "natural_key",
     "pinhole_K",
     "pose_problem",
+    "read_json",
 ]

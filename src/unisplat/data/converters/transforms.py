@@ -20,7 +20,6 @@ Conventions handled (each is recorded in the report):
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +40,7 @@ from .source import (
     natural_key,
     pinhole_K,
     pose_problem,
+    read_json,
 )
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
@@ -168,11 +168,8 @@ def read_transforms(path: Path, name: str, split: str = "train", depth_scale: fl
 
     ``image_dir``: the folder ``file_path`` is relative to, when it is not the json's (ScanNet++'s
     ``dslr/nerfstudio/transforms_undistorted.json`` names files of ``dslr/resized_undistorted_images``)."""
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError) as err:
-        raise FormatError(f"transforms: {path}: unreadable JSON ({err})") from err
-    list_key = "test_frames" if split == "test" and "test_frames" in data else "frames"
+    data = read_json(path, "transforms")
+    list_key = "test_frames" if split == "test" and isinstance(data, dict) and "test_frames" in data else "frames"
     if not isinstance(data, dict) or not isinstance(data.get(list_key), list):
         raise FormatError(f"transforms: {path}: missing field 'frames' (a list of frames)")
     shared = {k: data[k] for k in INTRINSIC_KEYS if k in data}
