@@ -104,4 +104,13 @@ def evaluate_share(rank: int | None) -> dict[str, object]:
     ground.update([prompts[i]["boxes"] for i in p_ids], [prompts[i]["scores"] for i in p_ids],
                   [prompts[i]["targets"] for i in p_ids], [prompts[i]["text"] for i in p_ids],
                   [prompts[i]["distractors"] for i in p_ids])
-    return {"det": det.compute(), "det_idle": det_idle.compute(), "occ": occ.compute(), "ground": ground.compute()}
+    out = {"det": det.compute(), "det_idle": det_idle.compute(), "occ": occ.compute(), "ground": ground.compute()}
+    # the downstream tasks' results files: their counts too must be the whole set's (their scores() use no self)
+    from torch import nn
+
+    from unisplat.tasks.downstream.det3d import Det3DTask
+    from unisplat.tasks.downstream.occupancy import OccupancyTask
+
+    out["det_task"] = Det3DTask.scores(None, nn.ModuleDict({"det": det}))
+    out["occ_task"] = OccupancyTask.scores(None, nn.ModuleDict({"occupancy": occ}))
+    return out

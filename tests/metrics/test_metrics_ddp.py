@@ -36,6 +36,29 @@ def _data() -> dict[str, torch.Tensor]:
     }
 
 
+def _task_scores(d: dict[str, torch.Tensor], ids: list[int], valid: torch.Tensor) -> dict[str, object]:
+    """The downstream tasks' ``scores`` (their results files, counts included; they use no ``self``). OVSS's
+    target views exist in sample 3 only, so rank 0 never updates that metric."""
+    from torch import nn
+
+    from unisplat.tasks.downstream.depth import DepthTask
+    from unisplat.tasks.downstream.ovss import OVSSTask
+    from unisplat.tasks.downstream.segmentation import SegmentationTask
+
+    depth = nn.ModuleDict({"median": DepthMetric(align="median"), "none": DepthMetric(align="none")})
+    seg = nn.ModuleDict({"segmentation": SegmentationMetric()})
+    ovss = nn.ModuleDict({"source": SegmentationMetric(), "target": SegmentationMetric()})
+    for metric in depth.values():
+        metric.update(d["depth"], d["gt_depth"], valid=valid)
+    seg["segmentation"].update(d["pred_labels"], d["labels"], valid=valid)
+    ovss["source"].update(d["pred_labels"], d["labels"], valid=valid)
+    has_target = torch.tensor(ids) == 3
+    if has_target.any():
+        ovss["target"].update(d["pred_labels"][has_target], d["labels"][has_target], valid=valid[has_target])
+    return {"depth": DepthTask.scores(None, depth), "segmentation": SegmentationTask.scores(None, seg),
+            "ovss": OVSSTask.scores(None, ovss)}
+
+
 def _evaluate(ids: list[int], valid: list[bool], pose_samples: bool, rank: int | None = None) -> dict[str, object]:
     d = {k: v[ids] for k, v in _data().items()}
     valid_t = torch.tensor(valid)
@@ -51,6 +74,7 @@ def _evaluate(ids: list[int], valid: list[bool], pose_samples: bool, rank: int |
     if pose_samples:
         metrics["pose_idle"].update(d["err_R"], d["err_t"], tags=tags, valid=valid_t)
     out = {name: metric.compute() for name, metric in metrics.items()}
+    out["tasks"] = _task_scores(d, ids, valid_t)
     out["embodiedscan"] = evaluate_share(rank)  # detection AP/AR, occupancy IoU, grounding accuracy
     return out
 
@@ -106,5 +130,10 @@ def test_metric_state_syncs_across_two_gloo_processes(tmp_path):
         _assert_close(result, single)
     assert single["pose"]["overall"]["count"] == 4 and single["pose_idle"]["overall"]["count"] == 3
     assert single["pose"]["medium"]["count"] == 1  # rank 1's only sample
+    tasks = single["tasks"]
+    labelled = (_data()["labels"] != 0).flatten(1).sum(1)  # label 0 is ignored
+    assert tasks["depth"]["num_images"] == 8 and tasks["ovss"]["target"]["ovss"]["pixels"] == labelled[3]
+    assert tasks["segmentation"]["num_pixels"] == tasks["ovss"]["source"]["ovss"]["pixels"] == labelled.sum()
     es = single["embodiedscan"]
+    assert es["det_task"]["num_gt_boxes"] > 0 and es["occ_task"]["num_occupied_voxels"] > 0
     assert es["det_idle"] == es["det"] and es["det"]["mAP_0.25"] > 0 and es["ground"]["overall"]["count"] == 3

@@ -22,6 +22,7 @@ from unisplat.metrics.segmentation import (
     segmentation_scores,
     update_confusion,
 )
+from unisplat.metrics.sync import synced_state
 
 __all__ = [
     "OVSS_CLASSES",
@@ -55,6 +56,7 @@ __all__ = [
     "relative_pose_errors",
     "segmentation_scores",
     "semantic_reconstruction_table",
+    "synced_state",
     "ssim",
     "to_jsonable",
     "update_confusion",

@@ -13,7 +13,7 @@ from typing import Any
 
 from torch import Tensor, nn
 
-from unisplat.metrics import DepthMetric
+from unisplat.metrics import DepthMetric, synced_state
 from unisplat.tasks.downstream.base import DownstreamTask
 from unisplat.types import Batch
 
@@ -37,7 +37,7 @@ class DepthTask(DownstreamTask):
 
     def scores(self, metrics: nn.ModuleDict) -> dict[str, Any]:
         depth = {align: {k: float(v) for k, v in metrics[align].compute().items()} for align in ALIGNMENTS}
-        return {"source": {"depth": depth}, "num_images": int(metrics["median"].count)}
+        return {"source": {"depth": depth}, "num_images": int(synced_state(metrics["median"], "count"))}
 
     def table_rows(self, scores: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
         head = type(self.head).__name__

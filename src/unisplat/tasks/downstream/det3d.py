@@ -21,6 +21,7 @@ from unisplat.geometry.camera import camera_centres
 
 from unisplat.metrics.det3d import IOU_THRESHOLDS, Detection3DMetric
 from unisplat.metrics.results import detection_table
+from unisplat.metrics.sync import synced_state
 from unisplat.tasks.downstream.backbone import Backbone
 from unisplat.tasks.downstream.base import DownstreamTask
 from unisplat.tasks.downstream.det3d_head import VoxelDetectionHead, VoxelDetections
@@ -119,7 +120,7 @@ class Det3DTask(DownstreamTask):
 
     def scores(self, metrics: nn.ModuleDict) -> dict[str, Any]:
         det = metrics["det"].compute()
-        return {"detection": det, "num_gt_boxes": int(metrics["det"].gt_counts.sum())}
+        return {"detection": det, "num_gt_boxes": int(synced_state(metrics["det"], "gt_counts").sum())}
 
     def table_rows(self, scores: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
         head = type(self.head).__name__

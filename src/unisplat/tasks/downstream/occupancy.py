@@ -17,6 +17,7 @@ from torch import Tensor, nn
 
 from unisplat.metrics.occupancy import OccupancyMetric
 from unisplat.metrics.results import _markdown, format_cell
+from unisplat.metrics.sync import synced_state
 from unisplat.tasks.downstream.base import DownstreamTask
 from unisplat.types import Batch
 
@@ -57,7 +58,7 @@ class OccupancyTask(DownstreamTask):
 
     def scores(self, metrics: nn.ModuleDict) -> dict[str, Any]:
         metric = metrics["occupancy"]
-        counts = metric.counts
+        counts = synced_state(metric, "counts")
         return {"occupancy": metric.compute(), "num_occupied_voxels": int(counts[1:, 1].sum())}
 
     def table_rows(self, scores: Mapping[str, Any]) -> dict[str, dict[str, Any]]:

@@ -24,7 +24,7 @@ from jaxtyping import Float, Int
 from torch import Tensor, nn
 
 from unisplat.losses.semantic import semantic_distillation
-from unisplat.metrics import OVSS_CLASSES, SegmentationMetric, ovss_predict
+from unisplat.metrics import OVSS_CLASSES, SegmentationMetric, ovss_predict, synced_state
 from unisplat.tasks.downstream.base import FreezeKind
 from unisplat.tasks.downstream.losses import DownstreamLoss
 from unisplat.tasks.downstream.model_task import ModelBackbone, ModelPrediction, ModelTask
@@ -185,7 +185,7 @@ class OVSSTask(ModelTask):
         out: dict[str, Any] = {}
         for view in ("source", "target"):
             metric = metrics[view]
-            pixels = int(metric.confusion.sum())
+            pixels = int(synced_state(metric, "confusion").sum())  # every rank's: all compute, or none does
             values = {k: float(v) for k, v in metric.compute().items()} if pixels else {"miou": None, "acc": None, "macc": None}
             out[view] = {"ovss": {**values, "pixels": pixels}}
         return out

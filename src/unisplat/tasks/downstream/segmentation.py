@@ -12,7 +12,7 @@ from typing import Any
 
 from torch import Tensor, nn
 
-from unisplat.metrics import SegmentationMetric
+from unisplat.metrics import SegmentationMetric, synced_state
 from unisplat.tasks.downstream.base import DownstreamTask
 from unisplat.types import Batch
 
@@ -41,7 +41,7 @@ class SegmentationTask(DownstreamTask):
     def scores(self, metrics: nn.ModuleDict) -> dict[str, Any]:
         metric = metrics["segmentation"]
         scores = {k: float(v) for k, v in metric.compute().items()}
-        return {"source": {"segmentation": scores}, "num_pixels": int(metric.confusion.sum())}
+        return {"source": {"segmentation": scores}, "num_pixels": int(synced_state(metric, "confusion").sum())}
 
     def table_rows(self, scores: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
         name = f"UniSplat + {type(self.head).__name__} (closed-set)"
