@@ -85,6 +85,37 @@ def test_random_sampler_without_resampling_gives_ranks_disjoint_shards_and_equal
     assert len(set(keys[0]) | set(keys[1])) == N_TRAIN
 
 
+def test_explicit_urls_take_their_own_sample_count_not_the_roots(root, tmp_path):
+    """train_urls beside root: the epoch is the named shards' length (their index.json), not <root>/train's."""
+    shards = write_set(tmp_path / "small", "train", [plane_sample(f"small_{i}", seed=50 + i) for i in range(4)], 2)
+    dm = MultiViewDataModule(root=str(root), train_urls=shards, batch_size=2, resampled=False, image_size=(8, 12))
+    loader = dm.train_dataloader()
+    keys = _keys(loader)
+    assert len(loader) == 4 // 2 and sorted(keys) == [f"small_{i}" for i in range(4)]
+    (tmp_path / "small" / "index.json").unlink()  # no index beside them: the count is unknown, not the root's
+    dm = MultiViewDataModule(root=str(root), train_urls=shards, batch_size=2, resampled=False, image_size=(8, 12))
+    with pytest.raises(ValueError, match="sample count is unknown"):
+        dm.train_dataloader()
+
+
+def test_shards_that_do_not_deal_evenly_to_the_readers_are_warned_about(root, tmp_path, caplog):
+    """Without resampling, readers with unequal shares repeat or drop samples every epoch: say so, with the shares."""
+    shards = write_set(tmp_path / "odd", "train", [plane_sample(f"odd_{i}", seed=70 + i) for i in range(12)], 4)
+
+    def loader(urls, rank=0):
+        dm = MultiViewDataModule(root=str(root), train_urls=urls, batch_size=2, resampled=False, image_size=(8, 12))
+        dm.trainer = type("FakeTrainer", (), {"global_rank": rank, "world_size": 2, "current_epoch": 0})()
+        return dm.train_dataloader()
+
+    with caplog.at_level("WARNING", logger="unisplat.data.datamodule"):
+        loader(shards)  # 3 shards of 4 over 2 ranks: 8 and 4 samples
+    assert "3 shards over 2 ranks x 1 workers give the readers [8, 4] samples" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="unisplat.data.datamodule"):
+        keys = [_keys(loader(shards[:2], rank)) for rank in range(2)]  # 2 shards: one each, read once
+    assert "give the readers" not in caplog.text and sorted(keys[0] + keys[1]) == sorted(f"odd_{i}" for i in range(8))
+
+
 def test_training_is_deterministic_given_the_seed(root):
     def run(seed: int) -> list[list]:
         dm = MultiViewDataModule(root=str(root), batch_size=3, batches_per_epoch=3, seed=seed, image_size=(8, 12),

@@ -10,7 +10,8 @@ DataLoader worker. Two reading modes, chosen by the split's view sampler:
   :func:`unisplat.data.shards.read_shards` (``wds.tarfile_to_samples`` with a handler, truncation checked
   against ``index.json``), a seeded ``wds.shuffle`` buffer, ``wds.decode`` + validation, view
   selection and ``wds.batched``. The loader cuts every epoch at the same number of batches on every
-  rank (``DataPipeline.with_epoch``). Without ``resampled`` no sample is read on two ranks.
+  rank (``DataPipeline.with_epoch``). Without ``resampled`` no sample is read on two ranks, and an epoch reads
+  each sample once only when the shards deal evenly to the ranks x workers (a warning says otherwise).
 - ``index`` (evaluation): the non-null keys of ``evaluation_index.json`` are dealt to ranks by sample
   (key i -> rank i mod world), each rank's list is padded to the same length with repeats flagged
   ``valid=False``, and every sample is seen exactly once. Every worker reads every shard but decodes only
@@ -51,6 +52,7 @@ from .shards import (
     class_counts,
     decode_samples,
     expand_urls,
+    index_class_counts,
     index_urls,
     read_evaluation_index,
     read_index,
@@ -358,6 +360,18 @@ class EpochLoader(DataLoader):
             )
 
 
+def _reader_shares(urls: list[str], counts: dict[str, int], world: int, workers: int) -> list[int | None]:
+    """Samples each reader (rank-major, then worker) gets without resampling: ``wds.split_by_node`` deals
+    shard i to rank i mod world, ``wds.split_by_worker`` a rank's j-th shard to worker j mod workers. None where
+    a reader has a shard of unknown count (no ``index.json`` lists it)."""
+    shares: list[int | None] = []
+    for rank in range(world):
+        for worker in range(max(1, workers)):
+            shards = urls[rank::world][worker :: max(1, workers)]
+            shares.append(sum(counts[u] for u in shards) if all(u in counts for u in shards) else None)
+    return shares
+
+
 def _rank_and_world(trainer) -> tuple[int, int]:
     if trainer is not None:
         return int(trainer.global_rank), int(trainer.world_size)
@@ -494,17 +508,22 @@ class MultiViewDataModule(L.LightningDataModule):
         ensure_synthetic(str(self.root), **self.synthetic)
 
     def _source(self, split: str) -> tuple[list[str], int | None, dict[str, int | None]]:
-        """(shard urls, sample count if known, class counts (:func:`class_counts`)) of ``split``."""
-        folder = self._split_dir(split)
-        index = read_index(folder) if folder is not None and (folder / "index.json").is_file() else None
+        """(shard urls, sample count if known, class counts (:func:`class_counts`)) of ``split``.
+
+        Explicit ``{split}_urls`` win over ``root``, and so do their own counts: the samples the ``index.json``
+        beside those shards lists for them (unknown when a shard has none) and that index's classes, never
+        ``<root>/<split>``'s, which describe another set."""
         if self.urls[split] is not None:
             urls = expand_urls(self.urls[split])
-        elif index is not None:
-            urls = index_urls(folder)
-        else:
+            counts = shard_counts(urls, warn=False)
+            samples = sum(counts.values()) if all(url in counts for url in urls) else None
+            return urls, samples, index_class_counts(urls)
+        folder = self._split_dir(split)
+        if folder is None or not (folder / "index.json").is_file():
             where = f"{folder}/index.json" if folder is not None else "no root"
             raise FileNotFoundError(f"MultiViewDataModule: no shards for split {split!r} ({where}; set {split}_urls)")
-        return urls, (index["samples"] if index is not None else None), class_counts(index)
+        index = read_index(folder)
+        return index_urls(folder), index["samples"], class_counts(index)
 
     def _mix_sources(self) -> tuple[list[list[str]], list[float], int | None, dict[str, int | None]]:
         """(urls per set, weights, total sample count if every set's is known, class counts) of train_mix."""
@@ -572,13 +591,23 @@ class MultiViewDataModule(L.LightningDataModule):
                     f"{split}: train_mix set {shards[0]}, ... has {len(shards)} shards for {world} ranks x "
                     f"{max(1, self.num_workers)} workers; write more shards or use resampled"
                 )
+        expected = shard_counts(urls)
+        if train and not resampled and not isinstance(sampler, IndexViewSampler) and sources is None:
+            shares = _reader_shares(urls, expected, world, self.num_workers)
+            if len(set(shares)) > 1:  # every reader yields the same number of batches per epoch
+                log.warning(
+                    "%s: %d shards over %d ranks x %d workers give the readers %s samples: every epoch, readers "
+                    "with fewer samples repeat some and readers with more leave some out; use resampled (the "
+                    "default) or a shard count and size that split evenly", split, len(urls), world,
+                    max(1, self.num_workers), ["?" if n is None else n for n in shares],
+                )  # fmt: skip
         counter = self._counters.setdefault(split, SkipCounter())
         stream = ClipStream(
             urls, sampler, batch_size, self.image_size, rank, world, resampled=resampled,
             shardshuffle=train and self.shardshuffle, shuffle_buffer=self.shuffle_buffer if train else 0,
             seed=self.seed, skip_bad=self.skip_bad, counter=counter, **class_args,
             context_range=(self.n_context, self.n_context_max) if train and self.n_context_max else None,
-            expected=shard_counts(urls), sources=sources, weights=weights,
+            expected=expected, sources=sources, weights=weights,
         )  # fmt: skip
         if stream.index_mode:
             return EpochLoader(stream, stream.num_index_batches(self.num_workers), self.num_workers, repeat=False)
