@@ -14,6 +14,8 @@ import yaml
 
 from unisplat.grid import (
     difference,
+    file_versions,
+    find_checkpoint,
     last_logged_metrics,
     logger_dir_args,
     main,
@@ -39,6 +41,25 @@ def test_last_logged_metrics_and_table(tmp_path):
     assert "| a | ok | 1/1 | ?/? | 14 | 1.5 | 17.25 | 0.5 |" in table
     assert "| b | failed: fit left no checkpoint under b | 0/1 | – | – | – | – | – |" in table
     assert result_value(results, "target.nvs.ssim") is None
+
+
+def test_a_rerun_cell_reports_its_own_metrics_and_checkpoint_not_a_failed_attempts(tmp_path):
+    """A cell without done.json is fit again in the same directory: only what that fit writes counts."""
+    import os
+
+    old = tmp_path / "version_0"
+    old.mkdir()
+    (old / "metrics.csv").write_text("epoch,step,train/loss/total,val/psnr\n0,9,0.9,21.5\n")
+    (old / "last.ckpt").write_bytes(b"old")
+    before = file_versions(tmp_path)
+    for n, loss in ((2, 0.5), (10, 0.4)):  # version_10 is written after version_2 (and sorts before it as text)
+        new = tmp_path / f"version_{n}"
+        new.mkdir()
+        (new / "metrics.csv").write_text(f"epoch,step,train/loss/total\n0,19,{loss}\n")
+        os.utime(new / "metrics.csv", ns=(0, (old / "metrics.csv").stat().st_mtime_ns + n))
+    assert last_logged_metrics(tmp_path, before) == {"train/loss/total": 0.4}
+    assert last_logged_metrics(tmp_path)["val/psnr"] == 21.5  # without ``before``: every file, as before
+    assert find_checkpoint(tmp_path, before) is None and find_checkpoint(tmp_path) == old / "last.ckpt"
 
 
 def test_logger_dir_args_follow_the_base_logger(tmp_path):

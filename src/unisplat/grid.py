@@ -42,10 +42,24 @@ EVAL_COLUMNS = ("target.nvs.psnr", "target.nvs.ssim", "source.ovss.miou", "targe
 LOWER_IS_BETTER = ("train/loss/total", "val/loss/total", "source.depth.rendered.rel")
 
 
-def last_logged_metrics(run_dir: Path) -> dict[str, float]:
-    """The last logged value of every metric in the run's ``metrics.csv`` files (CSVLogger)."""
+def file_versions(run_dir: Path) -> dict[Path, int]:
+    """Every ``metrics.csv`` and checkpoint under ``run_dir`` with its modification time (ns): taken before a fit,
+    it tells the files that fit wrote from those an earlier, failed attempt at the cell left there."""
+    paths = [*run_dir.rglob("metrics.csv"), *run_dir.rglob("*.ckpt")] if run_dir.is_dir() else []
+    return {p: p.stat().st_mtime_ns for p in paths}
+
+
+def _written_since(paths: list[Path], before: dict[Path, int] | None) -> list[Path]:
+    """``paths`` new or changed since ``before`` (all when None), oldest first."""
+    fresh = [p for p in paths if before is None or before.get(p) != p.stat().st_mtime_ns]
+    return sorted(fresh, key=lambda p: p.stat().st_mtime_ns)
+
+
+def last_logged_metrics(run_dir: Path, before: dict[Path, int] | None = None) -> dict[str, float]:
+    """The last logged value of every metric in the run's ``metrics.csv`` files (CSVLogger), newest file last;
+    with ``before`` (:func:`file_versions`), only the files written since."""
     values: dict[str, float] = {}
-    for path in sorted(run_dir.rglob("metrics.csv")):
+    for path in _written_since(list(run_dir.rglob("metrics.csv")), before):
         with path.open() as f:
             for row in csv.DictReader(f):
                 for key, value in row.items():
@@ -54,9 +68,10 @@ def last_logged_metrics(run_dir: Path) -> dict[str, float]:
     return values
 
 
-def find_checkpoint(run_dir: Path) -> Path | None:
-    """``last.ckpt`` if the run saved one, else the newest checkpoint under the run."""
-    ckpts = sorted(run_dir.rglob("*.ckpt"), key=lambda p: p.stat().st_mtime)
+def find_checkpoint(run_dir: Path, before: dict[Path, int] | None = None) -> Path | None:
+    """``last.ckpt`` if the run saved one, else the newest checkpoint under the run; with ``before``
+    (:func:`file_versions`), only among the checkpoints written since."""
+    ckpts = _written_since(list(run_dir.rglob("*.ckpt")), before)
     last = [p for p in ckpts if p.name == "last.ckpt"]
     return (last or ckpts or [None])[-1]
 
@@ -151,13 +166,14 @@ def run_one(
     cmd += [f"--trainer.default_root_dir={run_dir}", *logger_dir_args(configs, run_dir), *extra]
     if seed is not None:
         cmd.append(f"--seed_everything={seed}")
+    before = file_versions(run_dir)  # a cell without done.json may hold a failed attempt's logs and checkpoints
     start = time.perf_counter()
     with (run_dir / "fit.log").open("w") as log:
         rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT).returncode
     record: dict = {"name": name, "seed": seed, "override": str(override), "returncode": rc,
                     "fit_seconds": round(time.perf_counter() - start, 1), "command": cmd}  # fmt: skip
-    record["metrics"] = last_logged_metrics(run_dir)
-    ckpt = find_checkpoint(run_dir)
+    record["metrics"] = last_logged_metrics(run_dir, before)
+    ckpt = find_checkpoint(run_dir, before)
     record["checkpoint"] = str(ckpt) if ckpt else None
     record.update(step_budget(run_dir, ckpt))
     record["error"] = None
