@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import copy
+import json
 
 import numpy as np
 import pytest
 
-from unisplat.data.schema import CLASSES, SampleError, decode, encode, validate_sample
+from unisplat.data.schema import CLASSES, SAMPLE_FILES_KEY, SampleError, decode, encode, validate_sample
 
 
 def _assert_same(a: dict, b: dict) -> None:
@@ -114,7 +115,8 @@ def test_occupancy_labels_are_checked_against_the_occupancy_class_count_when_giv
 
 def test_decode_reports_missing_and_unreadable_files(sample):
     files = {"__key__": "plane_0", "__url__": "s.tar", **encode(sample)}
-    for name, expect in (("cams.npy", "missing required file plane_0.cams.npy"), ("rgb.2.png", "rgb.0.png")):
+    for name, expect in (("cams.npy", "missing required file plane_0.cams.npy"),
+                         ("rgb.2.png", "missing file plane_0.rgb.2.png, which meta.json lists")):
         partial = {k: v for k, v in files.items() if k != name}
         with pytest.raises(SampleError, match=expect) as info:
             decode(partial)
@@ -124,6 +126,25 @@ def test_decode_reports_missing_and_unreadable_files(sample):
     assert info.value.field == "depth.npy"
     with pytest.raises(SampleError, match="unexpected file plane_0.mask.npy"):
         decode({**files, "mask.npy": files["depth.npy"]})
+
+
+def test_a_sample_cut_short_after_its_meta_is_an_error_and_the_file_list_is_not_part_of_the_sample(sample):
+    """meta.json lists the sample's files: a tar read as a stream (``pipe:``) and cut before an optional file
+    (teacher.npz comes last) no longer gives a valid-looking sample without it. Older shards, without the list,
+    still read."""
+    files = {"__key__": "plane_0", "__url__": "s.tar", **encode(sample)}
+    assert "teacher.npz" in files and "depth.npy" in files
+    for name in ("teacher.npz", "depth.npy"):
+        with pytest.raises(SampleError, match=f"missing file plane_0.{name}, which meta.json lists") as info:
+            decode({k: v for k, v in files.items() if k != name})
+        assert info.value.field == name
+    whole = decode(files)
+    assert whole["meta"] == sample["meta"] and SAMPLE_FILES_KEY not in whole["meta"]
+    assert json.loads(encode(whole)["meta.json"]) == json.loads(files["meta.json"])  # round trip: the same list
+    meta = json.loads(files["meta.json"])
+    del meta[SAMPLE_FILES_KEY]
+    older = {k: v for k, v in files.items() if k != "teacher.npz"} | {"meta.json": json.dumps(meta).encode()}
+    assert "teacher" not in decode(older)  # schema-2 shards written before the list: optional files stay optional
 
 
 def test_sample_error_pickles_for_worker_processes():

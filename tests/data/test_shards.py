@@ -168,6 +168,21 @@ def test_a_clean_cut_is_caught_in_a_loose_file_and_warned_about_once_for_a_pipe(
     assert len(warned) == 1 and "loose.tar" in warned[0].getMessage()
 
 
+def test_a_pipe_cut_inside_the_last_sample_after_its_meta_is_an_error_not_a_sample_without_the_rest(tmp_path, samples):
+    """The cut falls between two files of the last sample (before its teacher.npz): meta.json's file list
+    tells, where a pipe has no index count and no end-of-archive check."""
+    [url] = write_set(tmp_path / "set", "train", samples[:3], samples_per_shard=3)
+    cut = tmp_path / "cut.tar"
+    cut.write_bytes(open(url, "rb").read()[: _member_offset(url, "plane_2.teacher.npz")])
+    with pytest.raises(SampleError, match="missing file plane_2.teacher.npz, which meta.json lists") as info:
+        list(iter_samples(f"pipe:cat {cut}"))
+    assert info.value.key == "plane_2"
+    counter = SkipCounter()
+    assert [s["__key__"] for s in iter_samples(f"pipe:cat {cut}", skip_bad=True, counter=counter)] == [
+        "plane_0", "plane_1"]
+    assert counter.count == 1
+
+
 def test_failing_pipe_command_is_a_shard_error(tmp_path):
     with pytest.raises(SampleError, match="tar") as info:
         list(iter_samples(f"pipe:cat {tmp_path}/missing.tar"))

@@ -22,7 +22,7 @@ from unisplat.data.commands import main as data_main
 from unisplat.data.datamodule import MultiViewDataModule
 from unisplat.data.inspect import inspect_shards
 from unisplat.data.inspect import main as inspect_main
-from unisplat.data.schema import CLASSES, SampleError, encode
+from unisplat.data.schema import CLASSES, SAMPLE_FILES_KEY, SampleError, encode
 from unisplat.data.shards import (
     ShardWriter,
     index_urls,
@@ -57,6 +57,7 @@ def test_plain_webdataset_reads_a_synth_set_into_the_same_arrays(synth_root):
     theirs = _plain_webdataset(urls)
     assert [s["__key__"] for s in theirs] == [s["__key__"] for s in ours]
     for a, b in zip(ours, theirs):
+        assert b["meta.json"].pop(SAMPLE_FILES_KEY) == sorted(k for k in b if not k.startswith("__"))  # its files
         assert b["meta.json"] == a["meta"] and b["refer.json"] == a["refer"]
         for field, name in (("cams", "cams.npy"), ("K", "intrinsics.npy"), ("depth", "depth.npy"),
                             ("label", "label.npy"), ("boxes", "boxes.npy"), ("occ", "occ.npy")):  # fmt: skip
@@ -133,7 +134,8 @@ def _write_v1_set(out_dir: Path, split: str, samples: list[dict], per_shard: int
         with tarfile.open(out_dir / name, "w", format=tarfile.USTAR_FORMAT) as tar:
             for sample in chunk:
                 files = encode(sample)
-                files["json"] = files.pop("meta.json")
+                del files["meta.json"]  # v1 wrote the meta alone, without v2's file list
+                files["json"] = json.dumps(sample["meta"], sort_keys=True).encode()
                 files["K.npy"] = files.pop("intrinsics.npy")
                 for suffix, data in files.items():
                     info = tarfile.TarInfo(f"{sample['__key__']}.{suffix}")

@@ -59,6 +59,7 @@ FILES_V2: dict[str, str] = {
     "teacher": "teacher.npz", "boxes": "boxes.npy", "occ": "occ.npy", "refer": "refer.json",
 }  # fmt: skip
 FILES_V1: dict[str, str] = {**FILES_V2, "meta": "json", "K": "k.npy"}  # as webdataset's reader names them
+SAMPLE_FILES_KEY = "sample_files"  # meta.json: the file suffixes encode wrote for the sample (read back, dropped)
 KEY_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_\-]{0,199}")
 _RGB_FILE = re.compile(r"^rgb\.(\d+)\.(png|jpg|jpeg)$")
 _ROTATION_TOL = 1e-3
@@ -286,8 +287,9 @@ def _png_bytes(img: np.ndarray) -> bytes:
 
 def encode(sample: dict) -> dict[str, bytes]:
     """The schema-v2 webdataset files of a (validated) sample: ``{suffix: bytes}``, e.g. ``"rgb.0.png"``,
-    ``"intrinsics.npy"`` (:data:`FILES_V2`); ``__`` entries of the sample are not written."""
-    files: dict[str, bytes] = {FILES_V2["meta"]: json.dumps(sample["meta"], sort_keys=True).encode()}
+    ``"intrinsics.npy"`` (:data:`FILES_V2`); ``__`` entries of the sample are not written. ``meta.json`` also
+    lists the sample's files (:data:`SAMPLE_FILES_KEY`), so a reader can tell a sample cut short."""
+    files: dict[str, bytes] = {}
     for i, img in enumerate(sample["rgb"]):
         files[f"rgb.{i}.png"] = _png_bytes(img)
     for name in ARRAY_FIELDS:
@@ -302,6 +304,8 @@ def encode(sample: dict) -> dict[str, bytes]:
         files[FILES_V2["teacher"]] = buf.getvalue()
     if "refer" in sample:
         files[FILES_V2["refer"]] = json.dumps(sample["refer"]).encode()
+    meta = {**sample["meta"], SAMPLE_FILES_KEY: sorted([*files, FILES_V2["meta"]])}
+    files[FILES_V2["meta"]] = json.dumps(meta, sort_keys=True).encode()
     return files
 
 
@@ -378,6 +382,14 @@ def assemble(files: dict[str, Any], where: str | None = None) -> dict:
     meta = files[table["meta"]]
     if not isinstance(meta, dict) or isinstance(meta.get("views"), bool) or not isinstance(meta.get("views"), int):
         fail("meta.views", f"expected a JSON object with an integer 'views', got {meta!r}")
+    if SAMPLE_FILES_KEY in meta:  # written by encode: every file of the sample (older shards lack the list)
+        meta = dict(meta)
+        listed = meta.pop(SAMPLE_FILES_KEY)
+        if not isinstance(listed, list) or not all(isinstance(n, str) for n in listed):
+            fail(f"meta.{SAMPLE_FILES_KEY}", f"expected a list of file names, got {listed!r}")
+        missing = sorted(set(listed) - set(names))
+        if missing:
+            fail(missing[0], f"missing file {key}.{missing[0]}, which meta.json lists (a tar cut inside this sample?)")
     sample: dict[str, Any] = {"__key__": key, "__schema__": version, "meta": meta}
     sample["rgb"] = _stack_rgb(files, meta["views"], fail)
     if "__url__" in files:
@@ -437,6 +449,7 @@ __all__ = [
     "CLASSES",
     "FILES_V1",
     "FILES_V2",
+    "SAMPLE_FILES_KEY",
     "READABLE_VERSIONS",
     "SCHEMA_VERSION",
     "SampleError",
