@@ -128,6 +128,16 @@ def test_corner_angle_loss_is_zero_at_the_truth_and_its_pi_twin_and_grows_with_t
     angles = torch.tensor([[0.3, 0, 0], [0.3 + math.pi, 0, 0], [0.5, 0, 0], [0.3, 0.3, 0]])
     loss = corner_angle_loss(angles, gt)
     assert loss[0] < 1e-6 and loss[1] < 1e-6 and loss[2] > 0.05 and loss[3] > 0.05
+    # a tilted box (9-DoF): its twin is (α + π, −β, −γ), the same box (IoU 1); α + π alone is another box
+    tilted = torch.tensor([[0.5, 0.2, 1.0, 1.2, 0.6, 0.9, 0.3, 0.25, -0.2, 1.0]], dtype=torch.float64)
+    twin, world_turn = tilted[:, :9].clone(), tilted[:, :9].clone()
+    twin[:, 6] += math.pi
+    twin[:, 7:9] *= -1
+    world_turn[:, 6] += math.pi
+    assert box3d_iou(twin, tilted[:, :9]).item() == pytest.approx(1.0, abs=1e-9)
+    assert box3d_iou(world_turn, tilted[:, :9]).item() < 0.7
+    assert corner_angle_loss(twin[:, 6:9], tilted).item() < 1e-9
+    assert corner_angle_loss(world_turn[:, 6:9], tilted).item() > 0.1
 
 
 def test_decoding_a_perfect_prediction_scores_ap_one_after_nms(synth_batch):

@@ -10,9 +10,11 @@ no voxel centre takes the single nearest voxel. A voxel claimed by several boxes
   voxel and class, y_qk = 1 for the assigned class of a positive voxel;
 - L_centre = Σ_pos SmoothL1(o_q − (c_box − c_q)/s) / P — centre offset in voxel units (β = 1/9);
 - L_size = Σ_pos |log ŝ − log s_box|₁ / P — log-size;
-- L_angle = Σ_pos min(‖C(c, s, θ̂) − C(c, s, θ)‖₁, ‖C(c, s, θ̂) − C(c, s, θ + πẑ)‖₁) / (8 P) — the corner loss
+- L_angle = Σ_pos min(‖C(c, s, θ̂) − C(c, s, θ)‖₁, ‖C(c, s, θ̂) − C(c, s, θ')‖₁) / (8 P) — the corner loss
   (Qi et al., Frustum PointNets, 2018) of the ground-truth box with the predicted ZXY angles, the minimum over
-  the box turned by π about z (the same box), in metres;
+  the box turned by π about its own z axis (the same box), in metres. With R = R_z(α)R_x(β)R_y(γ) that box is
+  R·R_z(π) = R_z(α + π)R_x(−β)R_y(−γ), so θ' = (α + π, −β, −γ) (α + π alone turns a tilted box about the
+  world's z: another box);
 
 L = λ_cls·L_cls + λ_centre·L_centre + λ_size·L_size + λ_angle·L_angle.
 """
@@ -71,11 +73,13 @@ def sigmoid_focal_loss(
 def corner_angle_loss(
     angles: Float[Tensor, "p 3"], gt: Float[Tensor, "p 9"]
 ) -> Float[Tensor, "p"]:
-    """Mean corner distance of the GT box with predicted angles vs the GT box (min over its π-about-z twin)."""
+    """Mean corner distance of the GT box with predicted angles vs the GT box (min over its twin turned by π
+    about its own z axis: angles (α + π, −β, −γ), module docstring)."""
     pred_box = torch.cat([gt[:, :6], angles], dim=-1)
     corners = box_corners(pred_box)
     flipped = gt.clone()
     flipped[:, 6] = flipped[:, 6] + math.pi
+    flipped[:, 7:9] = -flipped[:, 7:9]
     d0 = (corners - box_corners(gt)).abs().sum(-1).mean(-1)
     d1 = (corners - box_corners(flipped)).abs().sum(-1).mean(-1)
     return torch.minimum(d0, d1)
