@@ -171,6 +171,23 @@ def test_missing_contract_raises_clearly(tmp_path):
         fit(ViewedTask(store=False), RerunTrainingView(every_n_steps=1), tmp_path / "b", steps=1)
 
 
+def test_the_loss_curve_is_the_step_loss_also_with_gradient_accumulation(tmp_path):
+    """Lightning hands callbacks the loss divided by accumulate_grad_batches; the curve shows the loss itself."""
+
+    class ConstantLoss(ViewedTask):
+        def training_step(self, batch, batch_idx):
+            output, view_batch = fabricated_step(self.global_step)
+            return {"loss": torch.full((), 8.0) + 0 * self.layer(batch[0]).sum(), "output": output, "batch": view_batch}
+
+    for accumulate in (1, 4):
+        view = RerunTrainingView(every_n_steps=1000, path=str(tmp_path / f"acc{accumulate}.rrd"))
+        Trainer(max_steps=2, accumulate_grad_batches=accumulate, accelerator="cpu", logger=False,
+                enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+                default_root_dir=tmp_path, callbacks=[view]).fit(
+            ConstantLoss(), DataLoader(TensorDataset(torch.ones(16, 1)), batch_size=1))  # fmt: skip
+        assert read_recording(view.recording_path)["curves/loss"]["Scalars:scalars"] == [[8.0]], accumulate
+
+
 def test_other_ranks_write_nothing(tmp_path):
     view = RerunTrainingView(every_n_steps=1, path=str(tmp_path / "v.rrd"))
     task = ViewedTask()

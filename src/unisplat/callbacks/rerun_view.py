@@ -97,7 +97,9 @@ class RerunTrainingView(Callback):
         rec = self._file.stream
         rec.set_time("step", sequence=self._step)
         if self._step % self.scalars_every_n_steps == 0:
-            self._log_curves(trainer.callback_metrics, outputs)
+            # automatic optimisation hands callbacks the loss divided by accumulate_grad_batches: undo it
+            scale = trainer.accumulate_grad_batches if pl_module.automatic_optimization else 1
+            self._log_curves(trainer.callback_metrics, outputs, scale)
         if self._step % self.every_n_steps == 0 and self._step != self._viewed_step:
             self._viewed_step = self._step
             output, view_batch = _step_output(pl_module, outputs)
@@ -108,8 +110,9 @@ class RerunTrainingView(Callback):
             self._file.stream.set_time("step", sequence=trainer.global_step)
             self._log_curves(trainer.callback_metrics, None)
 
-    def _log_curves(self, metrics: dict[str, Any], outputs: Any) -> None:
-        """Single-number ``callback_metrics`` (plus the step's loss) under ``curves/``, each when its value changes.
+    def _log_curves(self, metrics: dict[str, Any], outputs: Any, loss_scale: float = 1) -> None:
+        """Single-number ``callback_metrics`` (plus the step's loss, times ``loss_scale``) under ``curves/``, each
+        when its value changes.
 
         ``callback_metrics`` keeps the last validation values between evaluations; logging only changed
         values puts each validation result once on the timeline instead of as a flat line.
@@ -119,7 +122,7 @@ class RerunTrainingView(Callback):
         values = {k: float(v) for k, v in metrics.items() if _is_number(v)}
         loss = outputs.get("loss") if isinstance(outputs, dict) else outputs
         if _is_number(loss) and "loss" not in values:
-            values["loss"] = float(loss)
+            values["loss"] = float(loss) * loss_scale
         changed = {k: v for k, v in values.items() if self._last_scalars.get(k) != v}
         self._last_scalars.update(changed)
         log_scalars(self._file.stream, "curves", changed)
