@@ -22,6 +22,7 @@ from unisplat.viz.recording import read_recording
 
 from export.readers import colmap_camera, nerfstudio_cameras, read_colmap_text
 from models.tiny import tiny_model
+from viz.test_rerun_log import image_buffer
 
 PHOTO_SIZES = [(48, 64), (40, 40), (70, 50)]  # (h, w): landscape, square, portrait
 
@@ -137,6 +138,9 @@ def test_depth_semantics_queries_and_recording_are_written(scene):
     entities = read_recording(out / "recording.rrd")
     assert "world/cameras/0" in entities and "world/cameras/2/depth" in entities
     assert "world/gaussians_app" in entities and "world/cameras/1/relevance_floor" in entities
+    # every image under a camera fills its pinhole's image space (the H/2 semantic PCA is upsampled to it)
+    for name in ("rgb", "render", "sem_pca"):
+        assert image_buffer(entities[f"world/cameras/1/{name}"], "Image").shape[:2] == (h, w), name
 
 
 def test_other_gaussian_sets_and_sh_degree_zero(scene, network_output, tmp_path):

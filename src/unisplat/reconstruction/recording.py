@@ -37,7 +37,7 @@ def write_recording(rec: "Reconstruction", path: str | Path, max_gaussians: int 
         log_views(stream, CAMERAS, rec.inputs.images, name="rgb")
         log_views(stream, CAMERAS, rec.render_rgb.clamp(0, 1), name="render")
         log_depth(stream, CAMERAS, rec.depth)
-        log_pca_features(stream, CAMERAS, rec.semantic_maps.float())
+        log_pca_features(stream, CAMERAS, rec.semantic_maps.float(), image_hw=cams.hw)  # H/2 maps, full frusta
         if rec.relevance_pixels is not None:
             for text, maps in zip(rec.queries, rec.relevance_pixels):
                 log_scalar_map(stream, CAMERAS, maps.clamp(min=0), name=f"relevance_{_slug(text)}")

@@ -169,12 +169,20 @@ def patch_grid_hw(num_patches: int, image_hw: tuple[int, int]) -> tuple[int, int
 
 
 def log_pca_features(
-    rec: rr.RecordingStream, prefix: str, features: Float[Array, "v c h w"], name: str = "sem_pca"
+    rec: rr.RecordingStream, prefix: str, features: Float[Array, "v c h w"], name: str = "sem_pca",
+    image_hw: tuple[int, int] | None = None,
 ) -> None:
-    """A semantic feature map ``[v, c, h, w]`` as images of its first three joint principal components."""
+    """A semantic feature map ``[v, c, h, w]`` as images of its first three joint principal components.
+
+    ``image_hw``: the size of the image space the images are logged into (a ``Pinhole``'s resolution, e.g. the
+    H/2 semantic maps under full-size cameras): the colours are upsampled to it (bilinear), since Rerun places an
+    image's pixels at the pinhole's pixel coordinates and a smaller image would cover only part of the frustum."""
     feats = features if isinstance(features, Tensor) else torch.from_numpy(np.asarray(features, dtype=np.float32))
-    colors = pca_colors(feats)  # on the features' device
-    log_views(rec, prefix, colors.permute(0, 3, 1, 2), name=name)
+    colors = pca_colors(feats).permute(0, 3, 1, 2)  # on the features' device, [v, 3, h, w] in [0, 1]
+    if image_hw is not None and tuple(colors.shape[-2:]) != tuple(image_hw):
+        colors = torch.nn.functional.interpolate(colors.float(), size=tuple(image_hw), mode="bilinear",
+                                                 align_corners=False).clamp(0, 1)  # fmt: skip
+    log_views(rec, prefix, colors, name=name)
 
 
 def log_cameras(
