@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import subprocess
 import sys
 from pathlib import Path
 
@@ -218,3 +219,13 @@ def test_every_registry_entry_builds_runs_and_learns(registry, name, case, tmp_p
     total.backward()
     silent = [n for n, p in params if p.requires_grad and (p.grad is None or not p.grad.abs().sum() > 0)]
     assert not silent, f"{registry.name}:{name} parameters without gradient: {silent}"
+
+
+def test_unisplat_list_imports_every_teacher_module():
+    """``unisplat list`` (and this file's cases) fill the registries from COMPONENT_MODULES: every teacher too."""
+    from unisplat.data.teachers import TEACHER_MODULES
+
+    assert set(TEACHER_MODULES) <= set(COMPONENT_MODULES)
+    listed = subprocess.run([sys.executable, "-m", "unisplat.cli", "list"], capture_output=True, text=True, check=True)
+    teachers = next(line for line in listed.stdout.splitlines() if line.split()[:1] == ["teachers"])
+    assert {"oracle", "vggt", "clip_dense", "lseg"} <= {t.strip(",") for t in teachers.split()[1:]}, teachers

@@ -70,6 +70,8 @@ COMPONENT_MODULES = (
     "unisplat.render",
     "unisplat.models.unisplat",
     "unisplat.text",
-    "unisplat.data.teachers.oracle",
+    "unisplat.data.teachers.oracle",  # = unisplat.data.teachers.TEACHER_MODULES (tests/test_registries.py checks)
     "unisplat.data.teachers.vggt",
+    "unisplat.data.teachers.clip_dense",
+    "unisplat.data.teachers.lseg",
 )
