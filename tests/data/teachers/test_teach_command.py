@@ -85,8 +85,38 @@ def test_a_killed_in_place_run_resumes_to_the_same_bytes(plane_set, tmp_path, mo
 
 def test_an_interrupted_run_of_another_teacher_is_not_silently_mixed_in(plane_set, tmp_path):
     (plane_set / STATE_FILE).write_text(json.dumps({"teachers": {"geometry": {"name": "vggt"}}, "done": ["x"]}))
-    with pytest.raises(SystemExit, match="interrupted teach run .* rerun that teacher to finish it, or delete"):
+    with pytest.raises(SystemExit, match="interrupted teach run .* rerun it the same way to finish it, or delete"):
         main(["data", "teach", "--teacher", "oracle", str(plane_set), "--no-progress"])
+
+
+def test_a_killed_run_into_a_separate_out_leaves_no_index_and_resumes_only_with_the_same_storage(
+        synth_val, tmp_path, monkeypatch):
+    """OUT holding an older taught set: its index.json goes at the start, so a half-rewritten OUT never looks
+    complete; a resumed run must store sem as the killed one did (no int8 and fp16 shards in one set)."""
+    out = tmp_path / "taught"
+    main(["data", "teach", "--teacher", "oracle", str(synth_val), "--out", str(out), "--no-progress"])
+    assert (out / "index.json").is_file()
+    real_call = OracleTeacher.__call__
+    calls = {"n": 0}
+
+    def dies_on_the_third_clip(self, images, ground_truth=None):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise RuntimeError("killed")
+        return real_call(self, images, ground_truth)
+
+    monkeypatch.setattr(OracleTeacher, "__call__", dies_on_the_third_clip)
+    with pytest.raises(SystemExit, match="killed"):
+        main(["data", "teach", "--teacher", "oracle", str(synth_val), "--out", str(out), "--sem-storage", "int8",
+              "--no-progress"])
+    assert not (out / "index.json").exists() and json.loads((out / STATE_FILE).read_text())["done"]
+    monkeypatch.setattr(OracleTeacher, "__call__", real_call)
+    with pytest.raises(SystemExit, match="interrupted teach run with --sem-storage int8"):
+        main(["data", "teach", "--teacher", "oracle", str(synth_val), "--out", str(out), "--no-progress"])
+    main(["data", "teach", "--teacher", "oracle", str(synth_val), "--out", str(out), "--sem-storage", "int8",
+          "--no-progress"])
+    assert read_index(out)["sem_storage"] == "int8" and not (out / STATE_FILE).exists()
+    assert {s["teacher"]["sem"].dtype.name for s in iter_samples(sorted(map(str, out.glob("*.tar"))))} == {"int8"}
 
 
 def test_geometry_of_one_teacher_and_semantics_of_another_coexist(synth_val, tmp_path):

@@ -8,7 +8,7 @@ file ``OUT/.teach-state.json`` lists the shards already done; a run that is kill
 skips them and gives the same bytes as an uninterrupted run (the tars are written deterministically).
 ``index.json`` is written last, with the teachers recorded under ``"teachers"`` ({group: {name, version,
 fields}}) and, when the teacher wrote semantics, the text encoder matching them (``text_encoder``,
-``text_encoder_version``, ``text_encoder_args``: :mod:`unisplat.text.record`); with a separate ``OUT`` the set is therefore incomplete (no index) until the run finishes.
+``text_encoder_version``, ``text_encoder_args``: :mod:`unisplat.text.record`); with a separate ``OUT`` the set is therefore incomplete (no index) until the run finishes (an ``index.json`` already in ``OUT`` is removed at the start). A resumed run must use the interrupted run's teacher and ``sem_storage``.
 """
 
 from __future__ import annotations
@@ -67,18 +67,22 @@ def iter_batches(samples: Iterator[dict], size: int) -> Iterator[list[dict]]:
         yield batch
 
 
-def _read_state(out_dir: Path, record: dict) -> dict[str, Any]:
-    """What a previous, interrupted run of the same teacher finished (an error for another teacher's run)."""
+def _read_state(out_dir: Path, record: dict, sem_storage: str) -> dict[str, Any]:
+    """What a previous, interrupted run of the same teacher (and ``sem_storage``) finished; an error for another
+    teacher's run or another storage, whose shards would be mixed with this run's."""
     path = out_dir / STATE_FILE
     if not path.is_file():
-        return {"teachers": record, "done": [], "kept": {}, "sem_dim": None}
+        return {"teachers": record, "done": [], "kept": {}, "sem_dim": None, "sem_storage": sem_storage}
     state = json.loads(path.read_text())
-    if state.get("teachers") != record:
+    stored = state.get("sem_storage", sem_storage)  # state files before sem_storage was recorded: unknown
+    if state.get("teachers") != record or stored != sem_storage:
+        ran = state.get("teachers") if state.get("teachers") != record else f"--sem-storage {stored}"
         raise RuntimeError(
-            f"{path}: an interrupted teach run with {state.get('teachers')} left this set half rewritten; "
-            f"rerun that teacher to finish it, or delete {path} to start over (the shards {state.get('done')} "
+            f"{path}: an interrupted teach run with {ran} left this set half rewritten; "
+            f"rerun it the same way to finish it, or delete {path} to start over (the shards {state.get('done')} "
             "keep its fields)"
         )
+    state["sem_storage"] = sem_storage
     return state
 
 
@@ -161,7 +165,9 @@ def teach_set(
     teacher.bind(index)
     record = index_record(teacher.provenance())
     out_dir.mkdir(parents=True, exist_ok=True)
-    state = _read_state(out_dir, record)
+    state = _read_state(out_dir, record, sem_storage)
+    if not in_place:  # a separate OUT has no index until the run finishes, even over an older taught set
+        (out_dir / INDEX_FILE).unlink(missing_ok=True)
     class_args = class_counts(index)
     counts = dict(zip(index["shards"], index.get("shard_samples", [None] * len(index["shards"]))))
     bar = tqdm(total=index["samples"], unit="clip", desc=f"teach {teacher.name}", disable=not progress)
