@@ -37,6 +37,19 @@ def test_source_colours_read_the_pixel_each_centre_was_unprojected_from():
     torch.testing.assert_close(colours, expected, atol=1e-5, rtol=0)
 
 
+def test_a_centre_behind_its_camera_takes_the_border_colour_on_its_side():
+    """Not the interior pixel a division by a negative z would mirror it onto."""
+    hw = (8, 8)
+    images = torch.zeros(1, 1, 3, *hw)
+    images[..., 1:-1, 1:-1] = 1.0  # white inside a black border, the right column red
+    images[..., 0, :, -1] = 1.0
+    K = torch.tensor([[8.0, 0, 4], [0, 8.0, 4], [0, 0, 1]])
+    cams = Cameras(torch.eye(4)[None, None], K[None, None], hw)
+    means = torch.tensor([[[0.1, 0.0, -2.0], [0.1, 0.0, 2.0], [-0.1, 0.0, -2.0]]])  # behind right, front, behind left
+    colours = source_colours(images, means, cams)
+    torch.testing.assert_close(colours[0], torch.tensor([[1.0, 0, 0], [1.0, 1, 1], [0.0, 0, 0]]))
+
+
 def test_source_colours_refuse_gaussians_that_do_not_split_over_the_views():
     cams = _cameras(1, 2, (4, 4))
     with pytest.raises(ValueError, match="view-major"):

@@ -29,7 +29,9 @@ def source_colours(
     """The image colour at each Gaussian centre's projection into its own view (bilinear, border-clamped).
 
     The n Gaussians are flattened view-major (``n = v · m``, as every head returns them), so Gaussian j belongs
-    to view ``j // m``. Pixel centres sit at +0.5 (DESIGN §3); centres behind the camera take the border colour.
+    to view ``j // m``. Pixel centres sit at +0.5 (DESIGN §3); a centre on or behind the camera plane (z ≤ 0)
+    takes the border colour on its side (its direction from the principal point, pushed out of the image: the
+    division by a negative z would mirror it onto an interior pixel).
     """
     b, v, _, h, w = images.shape
     n = means.shape[1]
@@ -39,7 +41,10 @@ def source_colours(
             f"{tuple(cameras.viewmats.shape)} do not match images {tuple(images.shape)}"
         )
     per_view = means.reshape(b, v, n // v, 3)
-    px, _ = project(per_view, cameras.Ks, cameras.viewmats)  # [b, v, m, 2]
+    px, z = project(per_view, cameras.Ks, cameras.viewmats)  # [b, v, m, 2], [b, v, m]
+    principal = cameras.Ks[..., None, :2, 2]  # [b, v, 1, 2]
+    behind = (z <= 0)[..., None]
+    px = torch.where(behind, principal - (px - principal) * 1e6, px)  # un-mirrored, far outside: the border
     scale = px.new_tensor([2.0 / w, 2.0 / h])
     grid = (px * scale - 1.0).reshape(b * v, 1, n // v, 2)
     sampled = F.grid_sample(
