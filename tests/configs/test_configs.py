@@ -94,6 +94,24 @@ def test_every_ablation_overrides_its_grid_base(path, bases, tmp_path):
     assert changed <= named, f"{path}: the model changed at {sorted(changed - named)}, not named by the override"
 
 
+# Table 5's loss rows: the terms the paper's row removes (every member of the group), on the grid's base
+TABLE5_REMOVED = {"wo_recalib": ("recalib_geo", "recalib_sem", "recalib_depth"), "wo_sem": ("sem",),
+                  "wo_geo": ("pose", "point"), "wo_self_sup": ("rgb", "lpips")}  # fmt: skip
+
+
+@pytest.mark.parametrize("row", sorted(TABLE5_REMOVED))
+def test_table5_loss_rows_remove_every_term_of_their_group_on_the_grid_base(row, bases, tmp_path):
+    """On tiny + full (the grid), 'w/o L_recalib' trains no recalibration term at all, and so on."""
+    path = FULL.parent / f"{row}.yaml"
+    base = bases(_grid_base(path))
+    cli = _instantiate([*_grid_base(path), path], [f"--trainer.default_root_dir={tmp_path}"])
+    removed = TABLE5_REMOVED[row]
+    assert all(base.model.objective.active[t] or base.model.objective.weights[t] == 0 for t in removed)
+    assert not any(cli.model.objective.active[t] for t in removed), {t: cli.model.objective.active[t] for t in removed}
+    kept = {t: on for t, on in base.model.objective.active.items() if t not in removed}
+    assert {t: cli.model.objective.active[t] for t in kept} == kept  # and nothing else
+
+
 def test_paper_config_is_the_paper_model():
     cli = _instantiate([CONFIGS / "pretrain" / "paper_vitl.yaml"])
     model = cli.model.model

@@ -1,5 +1,7 @@
-# Override config: stack it on a base pretraining config, e.g.
-#   unisplat fit --config configs/pretrain/tiny.yaml --config configs/ablations/table5/wo_self_sup.yaml
+# Override config: stack it on a base pretraining config and the full row (the grid's --base pair), e.g.
+#   unisplat fit --config configs/pretrain/tiny.yaml --config configs/ablations/table5/full.yaml \
+#     --config configs/ablations/table5/wo_self_sup.yaml
+# (on tiny.yaml alone the row would also lose the dual mask, which tiny.yaml turns off and full.yaml back on).
 # Table 5, row "w/o Self-sup.": no photometric reconstruction loss (lambda_rgb = lambda_LPIPS = 0).
 model:
   init_args:
