@@ -47,6 +47,7 @@ def test_baselines_match_numbers_computed_from_the_shards(report, synth):
 
     entries = json.loads((synth / "val" / "evaluation_index.json").read_text())
     psnrs, target_psnrs, rels, rots, hits, labelled = [], [], [], [], 0, 0
+    target_hits, target_labelled = 0, 0
     for sample, ctx in context_samples(synth):
         for v in entries[sample["__key__"]]["target"]:
             img = sample["rgb"][v].astype(np.float64) / 255.0
@@ -59,6 +60,10 @@ def test_baselines_match_numbers_computed_from_the_shards(report, synth):
             rels.append(100 * np.mean(np.abs(constants["median_depth"] - d) / d))
             lab = sample["label"][v]
             hits, labelled = hits + int((lab == constants["majority_class"]).sum()), labelled + int((lab > 0).sum())
+        for v in entries[sample["__key__"]]["target"]:
+            lab = sample["label"][v]
+            target_hits += int((lab == constants["majority_class"]).sum())
+            target_labelled += int((lab > 0).sum())
         R0, R1 = (sample["cams"][v, :3, :3].astype(np.float64) for v in ctx[:2])
         rots.append(math.degrees(math.acos(np.clip((np.trace(R1 @ R0.T) - 1) / 2, -1, 1))))
 
@@ -69,6 +74,7 @@ def test_baselines_match_numbers_computed_from_the_shards(report, synth):
     assert base["rot_deg"]["mean"] == pytest.approx(np.mean(rots), abs=1e-3)
     assert base["rot_deg"]["median"] == pytest.approx(np.median(rots), abs=1e-3)
     assert base["ovss"]["acc"] == pytest.approx(hits / labelled, abs=1e-6)
+    assert base["ovss_target"]["acc"] == pytest.approx(target_hits / target_labelled, abs=1e-6)  # the target views'
     assert 0 < base["depth_rel"]["median"] < base["depth_rel"]["none"] + 1e-6  # the image's own median is no worse
 
 

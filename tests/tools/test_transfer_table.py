@@ -34,3 +34,14 @@ def test_the_transfer_table_runs_at_its_smallest_setting(tmp_path):
     before = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("results.json")}
     subprocess.run([sys.executable, str(script), "--smallest", "--out", str(tmp_path)], check=True, cwd=ROOT)
     assert before and all(p.stat().st_mtime_ns == t for p, t in before.items())
+
+
+def test_the_baselines_are_scored_at_the_size_the_task_configs_test_at():
+    """The tiny downstream configs test at 32² from 64² shards: the baselines must see the same views."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("transfer_table", ROOT / "tools" / "bench" / "transfer_table.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert {tuple(module.config_image_size(task)) for task in module.TASKS} == {(32, 32)}
+    assert dict((label, key) for label, _, _, key in module.METRICS["ovss"])["target mIoU ↑"] == "target_miou"

@@ -43,7 +43,7 @@ import numpy as np
 import torch
 
 from unisplat.cli import main as cli_main
-from unisplat.data.shards import class_counts, index_urls, iter_shard, read_index
+from unisplat.data.shards import class_counts, index_urls, iter_shard, read_evaluation_index, read_index
 from unisplat.files import write_text_atomic
 from unisplat.lifting import VoxelGrid
 from unisplat.metrics.occupancy import OccupancyMetric, occupancy_grid
@@ -113,10 +113,15 @@ def run_cell(task: str, init: str, seed: int, args: argparse.Namespace, pretrain
     return record
 
 
-def _scenes(root: Path, split: str):
+def _scenes(root: Path, split: str, scored: bool = False):
+    """The split's samples; ``scored``: only those the index sampler scores (a non-null entry of the split's
+    evaluation_index.json, as the occupancy and grounding configs test), so the baselines see the models' scenes."""
     class_args = class_counts(read_index(root / split))
+    entries = read_evaluation_index(root / split) if scored else None
     for url in index_urls(root / split):
-        yield from iter_shard(url, **class_args)
+        for sample in iter_shard(url, **class_args):
+            if entries is None or entries.get(sample["__key__"]) is not None:
+                yield sample
 
 
 def occupancy_baselines(root: Path) -> dict[str, dict[str, float]]:
@@ -132,7 +137,7 @@ def occupancy_baselines(root: Path) -> dict[str, dict[str, float]]:
     per_voxel = counts.argmax(-1)
     constant = int(counts[..., 1:].sum((0, 1, 2)).argmax()) + 1
     metrics = {name: OccupancyMetric(k) for name in ("all_empty", "voxel_majority", "constant_class")}
-    for sample in _scenes(root, "test"):
+    for sample in _scenes(root, "test", scored=True):
         gt = occupancy_grid(torch.from_numpy(sample["occ"].astype(np.int64)), grid.dims)[None]
         metrics["all_empty"].update(torch.zeros_like(gt), gt)
         metrics["voxel_majority"].update(per_voxel[None], gt)
@@ -148,7 +153,7 @@ def occupancy_baselines(root: Path) -> dict[str, dict[str, float]]:
 def grounding_baselines(root: Path) -> dict[str, dict[str, float]]:
     """Expected top-1 accuracy of a random same-class candidate and of a random candidate, on the test prompts."""
     same, any_box, n = 0.0, 0.0, 0
-    for sample in _scenes(root, "test"):
+    for sample in _scenes(root, "test", scored=True):
         for item in sample.get("refer", []):
             same += 1.0 / (1 + int(item["distractors"]))
             any_box += 1.0 / len(sample["boxes"])

@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import yaml
 
 from unisplat import dotted
 from unisplat.cli import main as cli_main
@@ -69,7 +70,7 @@ METRICS: dict[str, list[tuple[str, str, bool, str | None]]] = {
             ("context PSNR ↑", "source.nvs.psnr", True, "psnr")],
     "ovss": [("source mIoU ↑", "source.ovss.miou", True, "miou"),
              ("source Acc. ↑", "source.ovss.acc", True, "acc"),
-             ("target mIoU ↑", "target.ovss.miou", True, "miou")],
+             ("target mIoU ↑", "target.ovss.miou", True, "target_miou")],
     "probe_seg": [("mIoU ↑", "source.segmentation.miou", True, "miou"),
                   ("Acc. ↑", "source.segmentation.acc", True, "acc")],
     "pose": [("C_final AUC@5 ↑", "pose.C_final.overall.auc5", True, "auc"),
@@ -134,15 +135,27 @@ def run_cell(args: argparse.Namespace, task: str, init: str, seed: int, checkpoi
     return results
 
 
+def config_image_size(task: str) -> list[int] | None:
+    """``data.init_args.image_size`` of ``configs/downstream/<task>_tiny.yaml`` (None: the shards' own size)."""
+    config = yaml.safe_load((CONFIGS / f"{task}_tiny.yaml").read_text())
+    size = config.get("data", {}).get("init_args", {}).get("image_size")
+    return None if size is None else [int(x) for x in size]
+
+
 def baseline_values(args: argparse.Namespace) -> dict[str, Any]:
-    """The trivial baselines on the test split (the learning report's functions) plus identity-pose AUC."""
+    """The trivial baselines on the test split (the learning report's functions) plus identity-pose AUC, at the
+    image size the tasks' configs test at (they must agree: the baselines are one set of views)."""
     classes = read_index(args.data_root / "train")["classes"]
-    dm = eval_datamodule(args.data_root, "test", None, args.batch_size)
+    sizes = {task: config_image_size(task) for task in args.tasks}
+    if len({None if s is None else tuple(s) for s in sizes.values()}) > 1:
+        raise ValueError(f"transfer_table: the task configs test at different image sizes {sizes}; run them apart")
+    dm = eval_datamodule(args.data_root, "test", next(iter(sizes.values())), args.batch_size)
     constants = training_constants(args.data_root)
     base = baselines(dm, constants, len(classes))
     return {
         "psnr": base["psnr"], "target_psnr": base.get("target_psnr"), "depth_rel_median": base["depth_rel"]["median"], "depth_rel_none": base["depth_rel"]["none"],
         "miou": base["ovss"]["miou"], "acc": base["ovss"]["acc"], "rot_deg": base["rot_deg"]["mean"],
+        "target_miou": None if base["ovss_target"] is None else base["ovss_target"]["miou"],
         "auc": 0.0,  # identity: zero translation has no direction (error 90° > every threshold)
         "constants": constants,
     }  # fmt: skip

@@ -29,7 +29,7 @@ from unisplat.data.datamodule import MultiViewDataModule
 from unisplat.data.shards import (
     index_urls, iter_shard, read_evaluation_index, read_index, write_evaluation_index,
 )  # fmt: skip
-from unisplat.metrics import DepthMetric, SegmentationMetric, psnr, relative_pose_errors
+from unisplat.metrics import DepthMetric, SegmentationMetric, psnr, relative_pose_errors, synced_state
 from unisplat.tasks.eval_protocol import EvalProtocolTask
 
 # "clearly beats": PSNR ≥ +1 dB; AbsRel and rotation error ≤ 0.8× the baseline; accuracy ≥ +5 points
@@ -138,7 +138,7 @@ def baselines(dm: MultiViewDataModule, constants: dict[str, Any], num_classes: i
     accuracy, on the same views the protocol scores."""
     dm.setup("test")
     depth = {"median": DepthMetric(align="median"), "none": DepthMetric(align="none")}
-    seg = SegmentationMetric(num_classes)
+    seg, seg_target = SegmentationMetric(num_classes), SegmentationMetric(num_classes)
     psnrs, target_psnrs, rots = [], [], []
     for batch in dm.test_dataloader():
         ctx, tgt = batch.context(), batch.target()
@@ -151,17 +151,22 @@ def baselines(dm: MultiViewDataModule, constants: dict[str, Any], num_classes: i
         for metric in depth.values():
             metric.update(constant, ctx.depth, valid=valid)
         seg.update(torch.full_like(ctx.labels, constants["majority_class"]), ctx.labels, valid)
+        if tgt.num_views and tgt.labels is not None:  # the same constant on the target views (their OVSS rows)
+            seg_target.update(torch.full_like(tgt.labels, constants["majority_class"]), tgt.labels, valid)
         gt = ctx.cameras.viewmats[:, :2].double()
         err_R, _ = relative_pose_errors(torch.eye(4, dtype=gt.dtype).expand_as(gt), gt)
         rots.append(err_R[valid])
     rot = torch.cat(rots)
     seg_scores = {k: float(v) for k, v in seg.compute().items()}
+    target_pixels = int(synced_state(seg_target, "confusion").sum())
+    target_scores = {k: float(v) for k, v in seg_target.compute().items()} if target_pixels else None
     return {
         "psnr": float(torch.cat(psnrs).mean()),
         "target_psnr": float(torch.cat(target_psnrs).mean()) if target_psnrs else None,
         "depth_rel": {align: float(m.compute()["rel"]) for align, m in depth.items()},
         "rot_deg": {"mean": float(rot.mean()), "median": float(rot.median())},
         "ovss": seg_scores,
+        "ovss_target": target_scores,
     }
 
 
