@@ -50,3 +50,29 @@ def test_gpu_suite_tiny_mode_needs_none_of_the_missing_packages(tmp_path):
     assert rows["train ddp"]["note"] == ""  # tiny.yaml has LPIPS off: nothing was dropped
     assert rows["gpu tests"]["status"].startswith("not run") and rows["render gsplat fwd+bwd"]["status"].startswith("not run")
     assert "| train fsdp + activation ckpt |" in done.stdout
+
+
+def test_the_gsplat_row_renders_what_the_torch_row_renders(monkeypatch):
+    """Its child process gets the suite's --tiny, --warmup and --device (not one fixed setting)."""
+    import importlib.util
+    import types
+
+    import torch
+
+    spec = importlib.util.spec_from_file_location("gpu_suite", ROOT / "tools" / "bench" / "gpu_suite.py")
+    suite = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(suite)
+    seen = {}
+
+    def run(cmd, **kwargs):
+        seen["cmd"] = cmd
+        return types.SimpleNamespace(returncode=0, stdout='{"row": "render gsplat fwd+bwd"}\n', stderr="")
+
+    monkeypatch.setitem(sys.modules, "gsplat", types.ModuleType("gsplat"))
+    monkeypatch.setattr(suite.subprocess, "run", run)
+    monkeypatch.setattr(suite, "WARMUP", 3)
+    suite.row_gsplat(torch.device("cuda:1"), True, 2, 10.0)
+    args = seen["cmd"][2:]
+    assert args[:3] == ["--gsplat-child", "--repeats", "2"] and "--tiny" in args
+    assert args[args.index("--warmup") + 1] == "3" and args[args.index("--device") + 1] == "cuda:1"
+    assert all(key != "V100" for key, _ in suite.BF16_PEAK_TFLOPS)  # no bf16 tensor cores: no bf16 peak

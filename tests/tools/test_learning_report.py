@@ -101,11 +101,30 @@ def test_curve_helpers(report, tmp_path):
                         "0,3,2.0,1.2,\n0,5,1.5,2.9,12.0\n")  # fmt: skip
     curves = report.read_curves(csv_path)
     assert curves["train/loss/total"] == [[1, 3.0], [2, 2.5], [3, 2.0], [5, 1.5]] and curves["val/psnr"] == [[5, 12.0]]
-    assert report.steps_per_minute(curves) == [2, 1, 2]
+    assert report.steps_per_minute(curves) == [3, 1, 2]  # logged steps are 0-based: step 2 = 3 steps done
     summary = report.curve_summary(curves, window=2)["train/loss/total"]
     assert summary == {"first": 2.75, "last": 1.75, "points": 4}
     svg = report.curves_svg(curves)
     assert svg.count("<polyline") == 3 and "train/loss/total" in svg
+
+
+def test_the_wall_clock_schedule_honours_warmup_fraction_as_a_fraction_of_the_budget(report, monkeypatch):
+    """A config with warmup_fraction (no step count in a time budget) warms up over that part of the time."""
+    from types import SimpleNamespace
+
+    clock = {"t": 0.0}
+    monkeypatch.setattr(report.time, "monotonic", lambda: clock["t"])
+    schedule = report.WallClockSchedule(seconds=100.0)
+    module = SimpleNamespace(hparams={"warmup_steps": 1000, "warmup_fraction": 0.1, "min_lr_ratio": 0.0})
+    schedule.on_train_start(SimpleNamespace(lr_scheduler_configs=[]), module)
+    factors = []
+    for t in (5.0, 10.0, 55.0, 100.0):
+        clock["t"] = t
+        factors.append(schedule.factor(step=10**6))
+    assert factors == pytest.approx([0.5, 1.0, 0.5, 0.0], abs=1e-9)  # half-way up, peak, half-way down, floor
+    steps = report.WallClockSchedule(seconds=100.0)
+    steps.on_train_start(SimpleNamespace(lr_scheduler_configs=[]), SimpleNamespace(hparams={"warmup_steps": 4}))
+    assert steps.factor(step=1) == pytest.approx(0.5)  # without warmup_fraction: the warm-up steps, as before
 
 
 def test_a_checkpoint_is_scored_end_to_end(report, synth, tmp_path):

@@ -48,9 +48,10 @@ import yaml
 ROOT = Path(__file__).resolve().parents[2]
 PAPER, TINY = ROOT / "configs/pretrain/paper_vitl.yaml", ROOT / "configs/pretrain/tiny.yaml"
 HIDDEN = ("kornia", "webdataset", "rerun", "lpips", "jsonargparse", "gsplat")  # not on the GPU machines
-# dense bf16 tensor-core peaks (TFLOP/s, no sparsity) by a substring of torch.cuda.get_device_name
+# dense bf16 tensor-core peaks (TFLOP/s, no sparsity) by a substring of torch.cuda.get_device_name; GPUs without
+# bf16 tensor cores (V100: its 125 TFLOP/s are fp16) are left out, so no MFU is claimed against a peak they lack
 BF16_PEAK_TFLOPS = (("H200", 989.0), ("H100 PCIe", 756.0), ("H100", 989.0), ("A100", 312.0), ("L40S", 362.0),
-                    ("A10G", 70.0), ("L4", 121.0), ("RTX 4090", 165.0), ("V100", 125.0))  # fmt: skip
+                    ("A10G", 70.0), ("L4", 121.0), ("RTX 4090", 165.0))  # fmt: skip
 
 
 def sync(device: torch.device) -> None:
@@ -283,7 +284,8 @@ def row_gsplat(device, tiny: bool, repeats: int, timeout: float) -> dict:
         import gsplat  # noqa: F401
     except ImportError:
         return {"row": "render gsplat fwd+bwd", "status": "not run: gsplat is not installed"}
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--gsplat-child", "--repeats", str(repeats)]
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--gsplat-child", "--repeats", str(repeats),
+           "--warmup", str(WARMUP), "--device", str(device), *(["--tiny"] if tiny else [])]  # the torch row's render
     try:
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
     except subprocess.TimeoutExpired:

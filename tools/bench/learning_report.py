@@ -76,23 +76,32 @@ def _finite(value: Any) -> Any:
 
 # ---- training ------------------------------------------------------------------------------------------------
 class WallClockSchedule(L.Callback):
-    """Warm-up (in steps) then cosine to ``min_lr_ratio`` over the wall-clock budget instead of ``total_steps``;
-    logs the elapsed training time as ``time/elapsed_min`` (steps per minute show the CPU contention)."""
+    """Warm-up then cosine to ``min_lr_ratio`` over the wall-clock budget instead of ``total_steps``; logs the
+    elapsed training time as ``time/elapsed_min`` (steps per minute show the CPU contention).
+
+    The warm-up is the task's ``warmup_steps``, or, when it sets ``warmup_fraction`` (a fraction of a step count a
+    time budget does not have), that fraction of the wall-clock budget, the cosine then running over the rest."""
 
     def __init__(self, seconds: float) -> None:
         self.seconds = float(seconds)
         self.start = time.monotonic()
-        self.warmup, self.floor = 0, 0.0
+        self.warmup, self.floor, self.warmup_fraction = 0, 0.0, None
 
     def factor(self, step: int) -> float:
-        if step < self.warmup:
-            return (step + 1) / self.warmup
         progress = min(1.0, (time.monotonic() - self.start) / self.seconds)
+        if self.warmup_fraction is not None:
+            if progress < self.warmup_fraction:
+                return max(progress / self.warmup_fraction, 1e-3)
+            progress = (progress - self.warmup_fraction) / (1.0 - self.warmup_fraction)
+        elif step < self.warmup:
+            return (step + 1) / self.warmup
         return self.floor + (1.0 - self.floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
     def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         hp = pl_module.hparams
         self.warmup, self.floor = int(hp.get("warmup_steps", 0)), float(hp.get("min_lr_ratio", 0.0))
+        fraction = hp.get("warmup_fraction")
+        self.warmup_fraction = None if fraction is None else float(fraction)
         self.start = time.monotonic()
         for config in trainer.lr_scheduler_configs:
             config.scheduler.lr_lambdas = [self.factor] * len(config.scheduler.lr_lambdas)
@@ -195,7 +204,7 @@ def steps_per_minute(curves: dict[str, list[list[float]]]) -> list[int]:
     if not points:
         return []
     counts = [0] * (int(max(t for _, t in points)) + 1)
-    previous = 0.0
+    previous = -1.0  # the logged step is 0-based: step k means k + 1 steps done
     for step, t in points:
         counts[int(t)] += int(step - previous)
         previous = step

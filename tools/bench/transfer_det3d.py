@@ -8,8 +8,8 @@ initialisation, same steps, several seeds, against the chance level, on the synt
 Each run is the real CLI: ``unisplat fit --config configs/downstream/det3d_tiny.yaml --seed_everything=SEED
 --trainer.max_steps=STEPS --model.total_steps=STEPS [--model.pretrained CKPT]`` then ``unisplat test`` of its
 last checkpoint on the test split (every clip with all its views); the numbers are read from each run's
-results.json. Without ``--pretrained`` the tiny pretraining (``configs/pretrain/tiny.yaml`` as it stands: 300
-steps capped at 5.5 minutes) runs first on the same data root.
+results.json. Without ``--pretrained`` the tiny pretraining (``configs/pretrain/tiny.yaml`` as it stands: its
+``max_steps``, capped by its ``max_time``) runs first on the same data root.
 
 Chance level, as the issue defines it: per test scene and per class seen in the training split, ``--chance-boxes``
 axis-aligned boxes of the class's mean training size at uniformly random positions inside the scene's bounds
