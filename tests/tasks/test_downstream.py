@@ -88,8 +88,10 @@ def test_layerwise_lr_decay_scales_each_layer():
     assert ids["model.decoder.norm.weight"] == 8
     scales = layer_scales(task.parameter_groups(), task.hparams.lr)
     assert scales[9] == 1.0 and scales[0] == pytest.approx(0.5**9) and scales[3] == pytest.approx(0.5**6)
-    for group in task.parameter_groups():
-        assert group["weight_decay"] == 0.0 or all(p.ndim >= 2 for p in group["params"])
+    names = {id(p): n for n, p in task.named_parameters()}
+    for group in task.parameter_groups():  # the same rule as pretraining (unisplat.tasks.decay)
+        assert group["weight_decay"] == 0.0 or all(p.ndim >= 2 and names[id(p)].endswith(".weight")
+                                                   for p in group["params"])
 
 
 def test_backbone_features_are_the_encoder_and_decoder_layers():

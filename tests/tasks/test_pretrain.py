@@ -64,6 +64,9 @@ def test_weight_decay_skips_norms_biases_and_tokens():
     assert all(p.ndim >= 2 for p in decay["params"])
     skipped = {names[id(p)] for p in no_decay["params"]}
     assert "encoder.camera_token" in skipped and "decoder.mask_token" in skipped and "encoder.pos_embed" in skipped
+    # 2-D but an embedding and a bias: the child heads' offsets pattern must not decay towards 0
+    assert {f"gaussian_{h}.child_{k}" for h in ("sem", "app") for k in ("embed", "bias")} <= skipped
+    assert all(names[id(p)].endswith(".weight") for p in decay["params"])
     assert len(decay["params"]) + len(no_decay["params"]) == len(list(module.model.parameters()))
 
 

@@ -19,6 +19,7 @@ from unisplat.losses import UniSplatObjective
 from unisplat.metrics.nvs import psnr
 from unisplat.models.unisplat import UniSplat
 from unisplat.tasks.agreement import check_model_data
+from unisplat.tasks.decay import decays
 from unisplat.types import Batch, ModelOutput
 
 
@@ -151,12 +152,13 @@ class PretrainTask(L.LightningModule):
         return self._step(batch, "val")
 
     def parameter_groups(self) -> list[dict[str, Any]]:
-        """AdamW groups: weight matrices decay; norms, biases, tokens and embeddings do not."""
+        """AdamW groups: layers' weight matrices decay; norms, biases, tokens and embeddings do not
+        (:func:`~unisplat.tasks.decay.decays`)."""
         decay, no_decay = [], []
         for name, p in self.model.named_parameters():
             if not p.requires_grad:
                 continue
-            (decay if p.ndim >= 2 and not name.endswith(("token", "pos_embed")) else no_decay).append(p)
+            (decay if decays(name, p) else no_decay).append(p)
         return [
             {"params": decay, "weight_decay": self.hparams.weight_decay},
             {"params": no_decay, "weight_decay": 0.0},

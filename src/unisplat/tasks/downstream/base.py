@@ -28,6 +28,7 @@ from torch import Tensor, nn
 
 from unisplat.export.encoder import CHECKPOINT_KEY, encoder_config
 from unisplat.metrics import semantic_reconstruction_table, write_results
+from unisplat.tasks.decay import decays
 from unisplat.tasks.downstream.backbone import Backbone
 from unisplat.tasks.downstream.heads import DownstreamHead
 from unisplat.tasks.downstream.losses import DownstreamLoss
@@ -289,10 +290,10 @@ class DownstreamTask(L.LightningModule, abc.ABC):
             if not p.requires_grad:
                 continue
             layer = ids[name.removeprefix("backbone.")] if name.startswith("backbone.") else top
-            decays = p.ndim >= 2 and not name.endswith(("token", "pos_embed"))
+            decaying = decays(name, p)
             group = groups.setdefault(
-                (layer, decays),
-                {"params": [], "lr": lr * decay ** (top - layer), "weight_decay": wd if decays else 0.0, "layer": layer},
+                (layer, decaying),
+                {"params": [], "lr": lr * decay ** (top - layer), "weight_decay": wd if decaying else 0.0, "layer": layer},
             )
             group["params"].append(p)
         return [groups[k] for k in sorted(groups)]
