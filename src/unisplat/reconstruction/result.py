@@ -1,7 +1,8 @@
 """What one reconstruction is (:class:`Reconstruction`) and the standard files it saves.
 
-Everything lives in the model's world frame: the first view's predicted camera (C_final) — OpenCV axes,
-the scale of the checkpoint's training teacher. ``Reconstruction.save(DIR)`` writes::
+Everything lives in the model's predicted world frame — OpenCV axes, the scale of the checkpoint's training
+teacher. It is the frame of C_final as the camera head predicts it: trained with view 0 at the identity, so close
+to the first view's camera, but not pinned there (each view's predicted camera is in the exported files). ``Reconstruction.save(DIR)`` writes::
 
     gaussians.ply              the exported Gaussian set in the 3DGS layout (export/ply.py)
     points3D.ply               its centres as a coloured point cloud (nerfstudio's ply_file_path)
@@ -154,7 +155,8 @@ class Reconstruction:
             "gaussian_set": self.gaussian_set,
             "gaussians": int(self.gaussians.means.shape[1]),
             "mapping": "original (u, v) = (x0 + u' (x1 - x0) / w, y0 + v' (y1 - y0) / h) for model pixel (u', v')",
-            "world_frame": "the first view's predicted camera (OpenCV axes: x right, y down, z forward)",
+            "world_frame": "the model's predicted frame: C_final as predicted, close to (not pinned at) view 0's camera "
+                           "(OpenCV axes: x right, y down, z forward)",
             "views": views,
         }
 
