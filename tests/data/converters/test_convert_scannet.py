@@ -243,7 +243,7 @@ def test_lsm_test_layout_writes_lsm_view_choice_labels_and_skips_inf_pose_clips(
 
 def test_lsm_test_layout_without_selected_seqs_takes_the_first_2n_minus_1_sorted_images(tmp_path):
     root = tmp_path / "scannet_test"
-    ids = ["a7", "a10", "a3", "b1", "a5"]  # file-name order (LSM's images_paths.sort()): a10 a3 a5 a7 b1
+    ids = ["a7", "a1", "a3", "b1", "a1-2"]  # file-name order (LSM's images_paths.sort()): a1-2 a1 a3 a7 b1
     cap = make_capture(seed=9, views=5)
     write_lsm_test(root, "scene0020_00", cap, ids)
     write_tsv(root / "scannetv2-labels.combined.tsv")
@@ -251,7 +251,7 @@ def test_lsm_test_layout_without_selected_seqs_takes_the_first_2n_minus_1_sorted
           "--split", "test", "--no-progress"])  # the real CLI
     main(["data", "inspect", str(tmp_path / "out" / "test")])  # raises on any invalid sample
     (sample,) = samples_of(tmp_path / "out" / "test")
-    assert sample["meta"]["frames"] == ["a10", "a3", "a5"] and sample["label"].shape == (3, 32, 32)
+    assert sample["meta"]["frames"] == ["a1-2", "a1", "a3"] and sample["label"].shape == (3, 32, 32)  # not by stem
     order = [ids.index(f) for f in sample["meta"]["frames"]]
     np.testing.assert_allclose(sample["cams"], cap.w2c[order], atol=1e-5)
     (entry,) = read_evaluation_index(tmp_path / "out" / "test").values()

@@ -259,7 +259,8 @@ def read_lsm_test(folder: Path, src: Path, split: str, depth_scale: float | None
         if views < 3 or views % 2 == 0:
             raise FormatError(f"scannet: {folder}: LSM's test rule takes 2N-1 frames (N context views at the even "
                               f"positions); convert with an odd --views >= 3, e.g. 3 (got {views})")
-        ids = sorted(p.stem for p in (folder / "images").glob("*.jpg"))
+        names = sorted(p.name for p in (folder / "images").glob("*.jpg"))  # by file name, as LSM sorts its paths
+        ids = [Path(name).stem for name in names]
     label_map = _label_map(src, folder / "labels") if (folder / "labels").is_dir() else None
     clips, dropped = lsm_test_clips(ids, views, selected is not None)
     if dropped:
