@@ -5,7 +5,11 @@
 # (fit + verdict) ends after about 3 minutes (session 10: 2 min 48 s with .venv and the data in place, 4 min 22 s
 # from a fresh clone, set-up included; session 11: 4 min 43 s, the same scores; session 12, on an AVX-512 AMD EPYC
 # whose numpy and torch round the generated set's last bits differently: 4 min 6 s, context 17.23 / target 15.47 dB,
-# rotation 25.1 / 13.3°; session 13, the same CPU: 5 min 14 s, the same scores to 0.01). The built-in synthetic
+# rotation 25.1 / 13.3°; session 13, the same CPU: 5 min 14 s, the same scores to 0.01; then, with weight decay
+# no longer on the child heads' 2-D child_embed / child_bias (a fix: unisplat.tasks.decay), 3 min 22 s with .venv
+# and data in place, context 17.19 / target 15.46 dB, rotation 25.4 / 14.5°, 8 / 10 clear wins; its 10-minute report,
+# 2 threads, 1,567 steps: 17.04 / 15.60 dB = +3.29 / +1.97, AbsRel 0.61× (point head 0.59×), rotation 23.5 / 11.0°
+# = 0.78× / 0.68× identity's, 10 / 10). The built-in synthetic
 # set (256 training clips, 32 val, 32 test; 64² shards, resized to 32² on loading) is generated under data/synth on
 # first use.
 #   unisplat fit --config configs/pretrain/tiny.yaml
