@@ -35,6 +35,20 @@ def plane_set(tmp_path) -> Path:
     return tmp_path / "plane"
 
 
+def _kill_the_oracle_on_clip(monkeypatch, n: int):
+    """Make the oracle raise on its n-th clip (a run killed midway); returns the real ``__call__``."""
+    real_call, calls = OracleTeacher.__call__, {"n": 0}
+
+    def dies(self, images, ground_truth=None):
+        calls["n"] += 1
+        if calls["n"] == n:
+            raise RuntimeError("killed")
+        return real_call(self, images, ground_truth)
+
+    monkeypatch.setattr(OracleTeacher, "__call__", dies)
+    return real_call
+
+
 def test_teaching_the_synthetic_set_with_the_oracle_reproduces_its_shards_bit_for_bit(synth_val, tmp_path, capsys):
     main(["data", "teach", "--teacher", "oracle", str(synth_val), "--out", str(tmp_path / "taught"), "--batch", "2",
           "--no-progress"])
@@ -55,16 +69,7 @@ def test_a_killed_in_place_run_resumes_to_the_same_bytes(plane_set, tmp_path, mo
     reference = _tars(tmp_path / "reference")
     assert reference != original
 
-    calls = {"n": 0}
-    real_call = OracleTeacher.__call__
-
-    def dies_on_the_fourth_clip(self, images, ground_truth=None):
-        calls["n"] += 1
-        if calls["n"] == 4:
-            raise RuntimeError("killed")
-        return real_call(self, images, ground_truth)
-
-    monkeypatch.setattr(OracleTeacher, "__call__", dies_on_the_fourth_clip)
+    real_call = _kill_the_oracle_on_clip(monkeypatch, 4)
     with pytest.raises(SystemExit, match="killed"):
         main(["data", "teach", "--teacher", "oracle", str(plane_set), "--no-progress"])
     now = _tars(plane_set)
@@ -76,7 +81,6 @@ def test_a_killed_in_place_run_resumes_to_the_same_bytes(plane_set, tmp_path, mo
 
     monkeypatch.setattr(OracleTeacher, "__call__", real_call)
     (plane_set / "train-000001.tar.tmp").write_bytes(b"left behind by a SIGKILL")
-    calls["n"] = 0
     main(["data", "teach", "--teacher", "oracle", str(plane_set), "--no-progress"])
     assert _tars(plane_set) == reference
     assert not (plane_set / STATE_FILE).exists() and not list(plane_set.glob("*.tmp"))
@@ -96,16 +100,7 @@ def test_a_killed_run_into_a_separate_out_leaves_no_index_and_resumes_only_with_
     out = tmp_path / "taught"
     main(["data", "teach", "--teacher", "oracle", str(synth_val), "--out", str(out), "--no-progress"])
     assert (out / "index.json").is_file()
-    real_call = OracleTeacher.__call__
-    calls = {"n": 0}
-
-    def dies_on_the_third_clip(self, images, ground_truth=None):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise RuntimeError("killed")
-        return real_call(self, images, ground_truth)
-
-    monkeypatch.setattr(OracleTeacher, "__call__", dies_on_the_third_clip)
+    real_call = _kill_the_oracle_on_clip(monkeypatch, 3)
     with pytest.raises(SystemExit, match="killed"):
         main(["data", "teach", "--teacher", "oracle", str(synth_val), "--out", str(out), "--sem-storage", "int8",
               "--no-progress"])
