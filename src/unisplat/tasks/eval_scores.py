@@ -27,6 +27,7 @@ from unisplat.metrics import (
     build_lpips,
     lpips_available,
     relative_pose_errors,
+    synced_state,
 )
 from unisplat.overlap import OVERLAP_TAGS, overlap_tag
 from unisplat.tasks.eval_pose import POSE_SOURCES
@@ -49,8 +50,7 @@ def _scores(metric: Metric, count: str | None = None) -> dict[str, Any]:
     """A metric's values as floats (None where not measured), plus its synced ``count`` state when named."""
     values = {k: _number(v) for k, v in metric.compute().items()}
     if count is not None:
-        with metric.sync_context():
-            values["count"] = int(getattr(metric, count))
+        values["count"] = int(synced_state(metric, count))
     return values
 
 
